@@ -1,0 +1,164 @@
+"""Target: the product of experts log p̃(x) = (1/T) Σ_m log p_m(T_m(x)), its gradient, and priorities.
+
+∇_x log p_m(T_m(x)) = (∂ log p_m/∂u)(T_m(x)) · J_m(x), J_m = dT_m/dx. The kinematics of a batch are
+computed once for all terms (terms evaluated at an IK projection P_N(x) share one cache per projection).
+
+Priorities: a term may carry a `level` (0 = highest). The gradient of level l is filtered through the null
+space of the stacked chart Jacobians J̄ of all terms of levels < l,
+    g = g_free + Σ_l g_l N_{<l},   N = I − J̄⁺ J̄   (exact: SVD with a rank cut-off; or damped:
+    N = I − J̄ᵀ (J̄ J̄ᵀ + λ I)⁻¹ J̄),
+terms without a level (priors, joint limits) are neither filtered nor filtering. A filtered gradient is the
+gradient of no density: then `exact_gradient` is False; `log_prob` is always the unfiltered log p̃.
+"""
+
+import numpy as np
+
+from pinvi.errors import NonFiniteError, check_batch
+from pinvi.kinematics import Kinematics, Needs, Tangent
+
+
+class Term:
+    """One factor p_m(T_m(x)) of the product: a transformation, an expert on its output, and options.
+
+    level: None (plain factor) or a priority level (0 highest); at: an IK projection whose output the
+    transformation is evaluated at (None: at x itself).
+    """
+
+    def __init__(self, transformation, expert, *, level=None, at=None, name=None):
+        if level is not None and (not isinstance(level, (int, np.integer)) or level < 0):
+            raise ValueError(f"level must be None or a non-negative integer, got {level!r}")
+        self.transformation, self.expert, self.level, self.at = transformation, expert, level, at
+        self.name = name or transformation.name
+
+    def __repr__(self):
+        return f"Term({self.name!r}, {type(self.expert).__name__}, level={self.level})"
+
+
+class Target:
+    """Unnormalised density on the chart of a robot, built from terms; batched value and gradient."""
+
+    def __init__(self, robot, terms, *, temperature=1.0, projector="exact", damping=1e-6, rcond=1e-9,
+                 name=None):
+        if not terms:
+            raise ValueError("a target needs at least one term")
+        if projector not in ("exact", "damped"):
+            raise ValueError(f"projector must be 'exact' or 'damped', got {projector!r}")
+        self.robot, self.terms = robot, list(terms)
+        self.dim = robot.nv
+        self.name = name or robot.name
+        self.temperature = temperature
+        self.projector, self.damping, self.rcond = projector, damping, rcond
+        self.evaluations = 0
+        names = [t.name for t in self.terms]
+        if len(set(names)) != len(names):
+            raise ValueError(f"term names must be unique, got {names}")
+        self._groups = {}                      # projection (or None) -> (needs, [terms])
+        for t in self.terms:
+            needs = t.transformation.needs(robot)
+            if t.expert.dim != t.transformation.dim:
+                raise ValueError(f"term {t.name!r}: expert dimension {t.expert.dim} does not match the "
+                                 f"transformation's output dimension {t.transformation.dim}")
+            if t.at is not None:
+                t.at.needs(robot)
+            prev, members = self._groups.get(t.at, (Needs(), []))
+            self._groups[t.at] = (prev | needs, members + [t])
+        self.levels = sorted({t.level for t in self.terms if t.level is not None})
+        self.exact_gradient = len(self.levels) < 2
+
+    @property
+    def temperature(self):
+        return self._temperature
+
+    @temperature.setter
+    def temperature(self, value):
+        if not np.isfinite(value) or value <= 0:
+            raise ValueError(f"temperature must be positive and finite, got {value}")
+        self._temperature = float(value)
+
+    # ------------------------------------------------------------------------------ evaluation
+    def _kinematics(self, X):
+        """One Kinematics per group of terms (x itself, and each IK projection)."""
+        robot = self.robot
+        Q = robot.to_q(X)
+        tangent = Tangent(*robot.chart_jacobian_block(X))
+        out = {}
+        for at, (needs, _) in self._groups.items():
+            if at is None:
+                out[at] = Kinematics(robot, X, needs=needs)
+            else:
+                Qn, Tn = at.project(robot, Q, tangent)
+                out[at] = Kinematics(robot, Q=Qn, tangent=Tn, needs=needs)
+        return out
+
+    def evaluate_terms(self, X, grad=True):
+        """Per term: (u = T(x) (N, d), log p_m(u) (N,), ∂ log p_m/∂x (N, nv) or None), unscaled by T."""
+        X = check_batch("x", X, self.dim)
+        kins = self._kinematics(X)
+        out = {}
+        for at, (_, members) in self._groups.items():
+            kin = kins[at]
+            for t in members:
+                u, J = t.transformation.evaluate(kin)
+                if grad:
+                    lp, du = t.expert.log_prob_and_grad(u)
+                    g = np.einsum("nd,ndk->nk", du, J)
+                else:
+                    lp, g = t.expert.log_prob(u), None
+                bad = ~np.isfinite(lp) if g is None else ~(np.isfinite(lp) & np.all(np.isfinite(g), axis=1))
+                if np.any(bad):
+                    n = int(np.argmax(bad))
+                    raise NonFiniteError(f"term {t.name!r} gave a non-finite log-density or gradient at "
+                                         f"sample {n} (x = {np.array2string(X[n], precision=4)})")
+                out[t.name] = (u, lp, g, J if grad else None)
+        return out
+
+    def log_prob(self, X):
+        """log p̃(x) (unfiltered, tempered by 1/T): (N,)."""
+        X = check_batch("x", X, self.dim)
+        terms = self.evaluate_terms(X, grad=False)
+        self.evaluations += X.shape[0]
+        return sum(lp for _, lp, _, _ in terms.values()) / self._temperature
+
+    def log_prob_and_grad(self, X, filtered=True):
+        """log p̃(x) (N,) and its gradient (N, nv); with priorities and filtered=True, the filtered one."""
+        X = check_batch("x", X, self.dim)
+        terms = self.evaluate_terms(X, grad=True)
+        self.evaluations += X.shape[0]
+        lp = sum(v[1] for v in terms.values())
+        if not filtered or self.exact_gradient:
+            g = sum(v[2] for v in terms.values())
+        else:
+            g = self._filtered_gradient(terms)
+        return lp / self._temperature, g / self._temperature
+
+    def cost(self, X):
+        """c(x) = −log p̃(x)."""
+        return -self.log_prob(X)
+
+    # ------------------------------------------------------------------------------ priorities
+    def _filtered_gradient(self, terms):
+        g = sum(terms[t.name][2] for t in self.terms if t.level is None)
+        g = 0.0 if isinstance(g, int) else g
+        J_above = []
+        for level in self.levels:
+            members = [t for t in self.terms if t.level == level]
+            g_l = sum(terms[t.name][2] for t in members)
+            if J_above:
+                g_l = self.nullspace_filter(np.concatenate(J_above, axis=1), g_l)
+            g = g + g_l
+            J_above += [terms[t.name][3] for t in members]
+        return g
+
+    def nullspace_filter(self, J, g):
+        """g N with N = I − J⁺J (exact, SVD rank cut-off rcond·σ_max) or the damped variant. J: (N, m, nv)."""
+        if self.projector == "damped":
+            A = J @ np.swapaxes(J, 1, 2) + self.damping * np.eye(J.shape[1])
+            Jg = np.einsum("nmk,nk->nm", J, g)
+            return g - np.einsum("nmk,nm->nk", J, np.linalg.solve(A, Jg[..., None])[..., 0])
+        _, s, Vt = np.linalg.svd(J, full_matrices=False)
+        keep = s > self.rcond * np.maximum(s[:, :1], 1e-300)
+        Vg = np.einsum("nrk,nk->nr", Vt, g) * keep
+        return g - np.einsum("nrk,nr->nk", Vt, Vg)
+
+    def __repr__(self):
+        return f"Target({self.name!r}, nv={self.dim}, terms={[t.name for t in self.terms]})"

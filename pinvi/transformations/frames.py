@@ -1,0 +1,95 @@
+"""Frame transformations: position of a point on a frame, rotation matrix, relative position of two frames.
+
+With J = [J_lin; J_ang] the LOCAL_WORLD_ALIGNED Jacobian of frame f with respect to x:
+- point p = p_f + R_f o (o a fixed offset in the frame):  dp/dx = J_lin − [R_f o]× J_ang;
+- rotation R_f (its 9 entries, row-major):                 dR/dx_k = [J_ang[:, k]]× R_f;
+- relative position d = p_a − p_b (world axes):            dd/dx = J_a − J_b;
+  expressed in frame b, r = R_bᵀ d:                        dr/dx = R_bᵀ (J_a − J_b + [d]× J_ang,b).
+"""
+
+import numpy as np
+
+from pinvi.kinematics import Needs
+from pinvi.lie import skew
+from pinvi.transformations.base import Transformation, select_rows
+
+# Levi-Civita symbol: (a × b)_i = ε_ijk a_j b_k
+EPS = np.zeros((3, 3, 3))
+EPS[0, 1, 2] = EPS[1, 2, 0] = EPS[2, 0, 1] = 1.0
+EPS[0, 2, 1] = EPS[2, 1, 0] = EPS[1, 0, 2] = -1.0
+
+
+def point_on_frame(kin, frame, offset):
+    """World position (N, 3) and Jacobian (N, 3, nv) of a point fixed at `offset` in `frame`."""
+    p, J = kin.position(frame), kin.frame_jacobian(frame)
+    if offset is None:
+        return p, J[:, :3]
+    r = kin.rotation(frame) @ offset
+    return p + r, J[:, :3] - np.einsum("nij,njk->nik", skew(r), J[:, 3:])
+
+
+class FramePosition(Transformation):
+    """World position of a frame (or of a point at `offset` in it), optionally only some rows."""
+
+    def __init__(self, frame, offset=None, rows=None):
+        self.frame = frame
+        self.offset = None if offset is None else np.asarray(offset, dtype=float).reshape(3)
+        self.rows = select_rows(rows, 3)
+        self.dim = len(self.rows)
+        self.name = f"position({frame})"
+
+    def needs(self, robot):
+        robot.frame_id(self.frame)
+        return Needs(frames={self.frame})
+
+    def evaluate(self, kin):
+        p, J = point_on_frame(kin, self.frame, self.offset)
+        return p[:, self.rows], J[:, self.rows]
+
+
+class FrameRotation(Transformation):
+    """The 9 entries of a frame's world rotation matrix, row-major (entry (i, j) at 3 i + j)."""
+
+    dim = 9
+
+    def __init__(self, frame):
+        self.frame = frame
+        self.name = f"rotation({frame})"
+
+    def needs(self, robot):
+        robot.frame_id(self.frame)
+        return Needs(frames={self.frame})
+
+    def evaluate(self, kin):
+        R = kin.rotation(self.frame)
+        W = kin.frame_jacobian(self.frame)[:, 3:]
+        dR = np.einsum("iab,nak,nbc->nick", EPS, W, R)
+        return R.reshape(-1, 9), dR.reshape(R.shape[0], 9, -1)
+
+
+class RelativePosition(Transformation):
+    """p_a − p_b in world axes, or R_bᵀ (p_a − p_b) with expressed_in='b'."""
+
+    def __init__(self, frame_a, frame_b, expressed_in="world", rows=None):
+        if expressed_in not in ("world", "b"):
+            raise ValueError(f"expressed_in must be 'world' or 'b', got {expressed_in!r}")
+        self.frame_a, self.frame_b, self.expressed_in = frame_a, frame_b, expressed_in
+        self.rows = select_rows(rows, 3)
+        self.dim = len(self.rows)
+        self.name = f"relative({frame_a}-{frame_b})"
+
+    def needs(self, robot):
+        robot.frame_id(self.frame_a)
+        robot.frame_id(self.frame_b)
+        return Needs(frames={self.frame_a, self.frame_b})
+
+    def evaluate(self, kin):
+        a, b = self.frame_a, self.frame_b
+        Ja, Jb = kin.frame_jacobian(a), kin.frame_jacobian(b)
+        d = kin.position(a) - kin.position(b)
+        J = Ja[:, :3] - Jb[:, :3]
+        if self.expressed_in == "b":
+            Rt = np.swapaxes(kin.rotation(b), 1, 2)
+            J = Rt @ (J + skew(d) @ Jb[:, 3:])
+            d = np.einsum("nij,nj->ni", Rt, d)
+        return d[:, self.rows], J[:, self.rows]

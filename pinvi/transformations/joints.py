@@ -1,0 +1,36 @@
+"""Joint coordinates: T(x) = x_I, a subset of the chart coordinates (e.g. the actuated joints)."""
+
+import numpy as np
+
+from pinvi.transformations.base import Transformation
+
+
+class JointCoordinates(Transformation):
+    """T(x) = x[I] with I given by joint names or indices (default: all 1-DoF joints).
+
+    At a projected configuration q̄ (kinematics built from an IK projection) it is the chart coordinates of
+    q̄, x̄ = difference(q_ref, q̄), with Jacobian dx̄/dx.
+    """
+
+    def __init__(self, joints=None):
+        self.joints = joints
+        self.name = "joints" if joints is None else f"joints{list(joints)}"
+        self._idx = None
+
+    def needs(self, robot):
+        idx = robot.actuated if self.joints is None else [robot.tangent_index(j) for j in self.joints]
+        idx = np.asarray(idx, dtype=int)
+        if len(idx) == 0 or len(set(idx.tolist())) != len(idx):
+            raise ValueError(f"joint coordinates must be distinct and not empty, got {self.joints}")
+        self._idx = idx
+        self.dim = len(idx)
+        return super().needs(robot)
+
+    def indices(self, robot):
+        self.needs(robot)
+        return self._idx
+
+    def evaluate(self, kin):
+        idx = self.indices(kin.robot)
+        xbar, J = kin.chart_coordinates(idx)
+        return xbar, J

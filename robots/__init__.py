@@ -1,0 +1,1 @@
+"""Robot descriptions shipped with pinvi: URDF/SRDF files and robot specs (JSON)."""

@@ -82,21 +82,20 @@ class Tangent:
 class Kinematics:
     """Kinematic quantities of a batch of configurations, computed once.
 
-    Build it from chart coordinates X (N, nv), or from configurations Q (N, nq) with a Tangent dq/dx.
+    Build it from chart coordinates X (N, nv) (Q = to_q(X) and the chart tangent may be passed if already
+    computed), or from configurations Q (N, nq) with a Tangent dq/dx (e.g. the output of an IK projection).
     """
 
     def __init__(self, robot, X=None, *, Q=None, tangent=None, needs=None):
         self.robot = robot
         needs = needs or Needs()
         m = robot.model
+        self.X = X
         if X is not None:
-            self.X = X
-            Q = robot.to_q(X)
-            tangent = Tangent(*robot.chart_jacobian_block(X))
-        else:
-            self.X = None
-            if Q is None or tangent is None:
-                raise ValueError("Kinematics needs X, or Q together with its tangent map")
+            Q = robot.to_q(X) if Q is None else Q
+            tangent = Tangent(*robot.chart_jacobian_block(X)) if tangent is None else tangent
+        elif Q is None or tangent is None:
+            raise ValueError("Kinematics needs X, or Q together with its tangent map")
         self.Q, self.tangent = Q, tangent
         self.N = N = Q.shape[0]
         nv = m.nv

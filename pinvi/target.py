@@ -64,6 +64,9 @@ class Target:
             self._groups[t.at] = (prev | needs, members + [t])
         self.levels = sorted({t.level for t in self.terms if t.level is not None})
         self.exact_gradient = len(self.levels) < 2
+        # full Jacobians are needed only of the terms whose Jacobians filter lower levels
+        self._need_jacobian = set() if self.exact_gradient else {
+            t.name for t in self.terms if t.level is not None and t.level < self.levels[-1]}
 
     @property
     def temperature(self):
@@ -84,24 +87,28 @@ class Target:
         out = {}
         for at, (needs, _) in self._groups.items():
             if at is None:
-                out[at] = Kinematics(robot, X, needs=needs)
+                out[at] = Kinematics(robot, X, Q=Q, tangent=tangent, needs=needs)
             else:
                 Qn, Tn = at.project(robot, Q, tangent)
                 out[at] = Kinematics(robot, Q=Qn, tangent=Tn, needs=needs)
         return out
 
     def evaluate_terms(self, X, grad=True):
-        """Per term: (u = T(x) (N, d), log p_m(u) (N,), ∂ log p_m/∂x (N, nv) or None), unscaled by T."""
+        """Per term: (u = T(x) (N, d), log p_m(u) (N,), ∂ log p_m/∂x (N, nv) or None, dT/dx or None).
+
+        Values are unscaled by the temperature; dT/dx is kept only for terms whose Jacobian filters others.
+        """
         X = check_batch("x", X, self.dim)
         kins = self._kinematics(X)
         out = {}
         for at, (_, members) in self._groups.items():
             kin = kins[at]
             for t in members:
-                u, J = t.transformation.evaluate(kin)
+                T = t.transformation
+                u, J = T.evaluate(kin, jacobian=grad and t.name in self._need_jacobian)
                 if grad:
                     lp, du = t.expert.log_prob_and_grad(u)
-                    g = np.einsum("nd,ndk->nk", du, J)
+                    g = T.vjp(kin, du, J)
                 else:
                     lp, g = t.expert.log_prob(u), None
                 bad = ~np.isfinite(lp) if g is None else ~(np.isfinite(lp) & np.all(np.isfinite(g), axis=1))

@@ -19,9 +19,18 @@ class Transformation:
         """What the kinematics cache must compute; also validates names against the robot."""
         return Needs()
 
-    def evaluate(self, kin):
-        """Value (N, dim) and Jacobian with respect to x (N, dim, nv)."""
+    def evaluate(self, kin, jacobian=True):
+        """Value (N, dim) and Jacobian with respect to x (N, dim, nv).
+
+        With jacobian=False a transformation that has a cheaper `vjp` may return (value, None).
+        """
         raise NotImplementedError
+
+    def vjp(self, kin, cotangent, jacobian=None):
+        """cotangentᵀ · dT/dx: (N, nv), for a cotangent (N, dim) (e.g. ∂ log p/∂u); uses `jacobian` if given."""
+        if jacobian is None:
+            jacobian = self.evaluate(kin)[1]
+        return np.einsum("nd,ndk->nk", cotangent, jacobian)
 
     def __call__(self, robot, X):
         """Evaluate on a batch X (N, nv) of a robot (builds its own Kinematics: for tests and scripts)."""

@@ -21,7 +21,7 @@ class CenterOfMass(Transformation):
             robot.frame_id(f)
         return Needs(frames=set(self.relative_to), com=True)
 
-    def evaluate(self, kin):
+    def evaluate(self, kin, jacobian=True):
         c, J = kin.com(), kin.com_jacobian()
         if self.relative_to:
             F = len(self.relative_to)

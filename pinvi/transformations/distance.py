@@ -36,7 +36,7 @@ class PointDistances(Transformation):
             robot.frame_id(f)
         return Needs(frames={f for f, _ in self.points})
 
-    def evaluate(self, kin):
+    def evaluate(self, kin, jacobian=True):
         vals, jacs = [], []
         for f, off in self.points:
             p, Jp = point_on_frame(kin, f, off)

@@ -2,7 +2,8 @@
 
 With J = [J_lin; J_ang] the LOCAL_WORLD_ALIGNED Jacobian of frame f with respect to x:
 - point p = p_f + R_f o (o a fixed offset in the frame):  dp/dx = J_lin − [R_f o]× J_ang;
-- rotation R_f (its 9 entries, row-major):                 dR/dx_k = [J_ang[:, k]]× R_f;
+- rotation R_f (its 9 entries, row-major):                 dR/dx_k = [J_ang[:, k]]× R_f
+  (so the pull-back of a cotangent W is J_angᵀ Σ_c R[:, c] × W[:, c]);
 - relative position d = p_a − p_b (world axes):            dd/dx = J_a − J_b;
   expressed in frame b, r = R_bᵀ d:                        dr/dx = R_bᵀ (J_a − J_b + [d]× J_ang,b).
 """
@@ -12,11 +13,6 @@ import numpy as np
 from pinvi.kinematics import Needs
 from pinvi.lie import skew
 from pinvi.transformations.base import Transformation, select_rows
-
-# Levi-Civita symbol: (a × b)_i = ε_ijk a_j b_k
-EPS = np.zeros((3, 3, 3))
-EPS[0, 1, 2] = EPS[1, 2, 0] = EPS[2, 0, 1] = 1.0
-EPS[0, 2, 1] = EPS[2, 1, 0] = EPS[1, 0, 2] = -1.0
 
 
 def point_on_frame(kin, frame, offset):
@@ -42,7 +38,7 @@ class FramePosition(Transformation):
         robot.frame_id(self.frame)
         return Needs(frames={self.frame})
 
-    def evaluate(self, kin):
+    def evaluate(self, kin, jacobian=True):
         p, J = point_on_frame(kin, self.frame, self.offset)
         return p[:, self.rows], J[:, self.rows]
 
@@ -60,11 +56,24 @@ class FrameRotation(Transformation):
         robot.frame_id(self.frame)
         return Needs(frames={self.frame})
 
-    def evaluate(self, kin):
+    def evaluate(self, kin, jacobian=True):
         R = kin.rotation(self.frame)
-        W = kin.frame_jacobian(self.frame)[:, 3:]
-        dR = np.einsum("iab,nak,nbc->nick", EPS, W, R)
+        if not jacobian:
+            return R.reshape(-1, 9), None
+        W = kin.frame_jacobian(self.frame)[:, 3:, None, :]          # (N, 3, 1, nv): ω_k per axis
+        Rc = R[:, :, :, None]                                       # (N, 3, 3, 1): row i, column c
+        dR = np.stack([W[:, 1] * Rc[:, 2] - W[:, 2] * Rc[:, 1],     # (ω_k × R[:, c])_i
+                       W[:, 2] * Rc[:, 0] - W[:, 0] * Rc[:, 2],
+                       W[:, 0] * Rc[:, 1] - W[:, 1] * Rc[:, 0]], axis=1)
         return R.reshape(-1, 9), dR.reshape(R.shape[0], 9, -1)
+
+    def vjp(self, kin, cotangent, jacobian=None):
+        """Σ_ic w_ic (ω_k × R_c)_i = ω_k · Σ_c R_c × w_c: a 3-vector per sample against the angular rows."""
+        if jacobian is not None:
+            return super().vjp(kin, cotangent, jacobian)
+        R = kin.rotation(self.frame)
+        a = np.cross(R, cotangent.reshape(-1, 3, 3), axis=1).sum(axis=2)    # Σ_c R[:, c] × w[:, c]
+        return np.einsum("ni,nik->nk", a, kin.frame_jacobian(self.frame)[:, 3:])
 
 
 class RelativePosition(Transformation):
@@ -83,7 +92,7 @@ class RelativePosition(Transformation):
         robot.frame_id(self.frame_b)
         return Needs(frames={self.frame_a, self.frame_b})
 
-    def evaluate(self, kin):
+    def evaluate(self, kin, jacobian=True):
         a, b = self.frame_a, self.frame_b
         Ja, Jb = kin.frame_jacobian(a), kin.frame_jacobian(b)
         d = kin.position(a) - kin.position(b)

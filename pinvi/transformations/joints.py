@@ -30,7 +30,15 @@ class JointCoordinates(Transformation):
         self.needs(robot)
         return self._idx
 
-    def evaluate(self, kin):
+    def evaluate(self, kin, jacobian=True):
         idx = self.indices(kin.robot)
-        xbar, J = kin.chart_coordinates(idx)
-        return xbar, J
+        if kin.X is not None and not jacobian:
+            return kin.X[:, idx], None                  # dx[idx]/dx is a selection: see vjp
+        return kin.chart_coordinates(idx)
+
+    def vjp(self, kin, cotangent, jacobian=None):
+        if jacobian is not None or kin.X is None:
+            return super().vjp(kin, cotangent, jacobian)
+        g = np.zeros((kin.N, kin.robot.nv))
+        g[:, self.indices(kin.robot)] = cotangent
+        return g

@@ -21,6 +21,6 @@ class Stack(Transformation):
         self.dim = sum(t.dim for t in self.parts)
         return needs
 
-    def evaluate(self, kin):
+    def evaluate(self, kin, jacobian=True):
         out = [t.evaluate(kin) for t in self.parts]
         return np.concatenate([v for v, _ in out], axis=1), np.concatenate([j for _, j in out], axis=1)

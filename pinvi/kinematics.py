@@ -63,11 +63,12 @@ class Tangent:
         """J_x = J_v · dq/dx for Jv of shape (N, ..., nv)."""
         if self.kind == "identity":
             return Jv
+        N, nv = Jv.shape[0], Jv.shape[-1]
         if self.kind == "free_flyer":
             Jx = Jv.copy()
-            Jx[..., :6] = np.einsum("n...j,njk->n...k", Jv[..., :6], self.block)
+            Jx[..., :6] = (Jv[..., :6].reshape(N, -1, 6) @ self.block).reshape(Jv.shape[:-1] + (6,))
             return Jx
-        return np.einsum("n...j,njk->n...k", Jv, self.block)
+        return (Jv.reshape(N, -1, nv) @ self.block).reshape(Jv.shape)
 
     def full_matrix(self, N, nv):
         """dq/dx as a full (N, nv, nv) array."""

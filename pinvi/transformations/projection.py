@@ -77,12 +77,9 @@ def jlog6(nu):
 
 
 def _block_rt(R, X):
-    """diag(Rᵀ, Rᵀ) X for X of shape (N, 6, ...)."""
+    """diag(Rᵀ, Rᵀ) X for X of shape (N, 6, k)."""
     Rt = np.swapaxes(R, -1, -2)
-    out = np.empty_like(X)
-    out[:, :3] = np.einsum("nab,nb...->na...", Rt, X[:, :3])
-    out[:, 3:] = np.einsum("nab,nb...->na...", Rt, X[:, 3:])
-    return out
+    return np.concatenate([Rt @ X[:, :3], Rt @ X[:, 3:]], axis=1)
 
 
 # ------------------------------------------------------------------------------------------------------ targets
@@ -242,7 +239,7 @@ class IKProjection:
             return e, J, J, None
         R, p = kin.rotation(f), kin.position(f)
         Rt_t = np.swapaxes(value[:, :3, :3], 1, 2)
-        pE = np.einsum("nab,nb->na", Rt_t, p - value[:, :3, 3])
+        pE = (Rt_t @ (p - value[:, :3, 3])[..., None])[..., 0]
         e = log6(Rt_t @ R, pE)
         if not derivatives:
             return (e,)
@@ -264,16 +261,15 @@ class IKProjection:
             return HTy, Hu[:, t.rows]
         JA = kin.frame_jacobian_v(t.frame)
         W = JA[:, 3:]
-        yt = np.concatenate([np.einsum("nab,nb->na", R, y[:, :3]), np.einsum("nab,nb->na", R, y[:, 3:])], axis=1)
+        yt = np.concatenate([R @ y[:, :3, None], R @ y[:, 3:, None]], axis=1)[..., 0]       # diag(R, R) y
         HTy = (yt[:, None, :] @ HA.reshape(n, 6, nv * nv)).reshape(n, nv, nv)
-        # − Σ_b ỹ_b (ω_k × J_b,j)_b = − ((J_b,j × ỹ_b) · ω_k), summed over the linear and angular blocks
-        c = (np.cross(np.swapaxes(JA[:, :3], 1, 2), yt[:, None, :3])
-             + np.cross(np.swapaxes(JA[:, 3:], 1, 2), yt[:, None, 3:]))         # (n, nv, 3)
-        HTy -= c @ W
+        # − Σ_b ỹ_b · (ω_k × J_b,j) over the linear and angular blocks b = − (J_bᵀ [ỹ_b]× W)[j, k]
+        HTy -= np.swapaxes(JA[:, :3], 1, 2) @ (lie.skew(yt[:, :3]) @ W)
+        HTy -= np.swapaxes(JA[:, 3:], 1, 2) @ (lie.skew(yt[:, 3:]) @ W)
         Hu = (u[:, None, None, :] @ HA)[:, :, 0, :]                              # (n, 6, nv)
-        s = JA @ u[:, :, None]                                                   # (n, 6, 1)
-        Hu[:, :3] -= lie.skew(-s[:, :3, 0]) @ W                                  # ω_k × s = −[s]× ω_k
-        Hu[:, 3:] -= lie.skew(-s[:, 3:, 0]) @ W
+        s = (JA @ u[:, :, None])[..., 0]                                         # (n, 6)
+        Hu[:, :3] += lie.skew(s[:, :3]) @ W                                      # − ω_k × s = [s]× ω_k
+        Hu[:, 3:] += lie.skew(s[:, 3:]) @ W
         return HTy, _block_rt(R, Hu)
 
     def _step(self, kin, values):
@@ -309,7 +305,7 @@ class IKProjection:
             kin = Kinematics(robot, Q=Q, tangent=tangent, needs=needs)
             delta, ddelta = self._step(kin, values)
             Q, M = self._integrate(robot, Q, delta, ddelta)
-            tangent = Tangent("full", tangent.apply(M))
+            tangent = Tangent("full", M @ tangent.block if tangent.kind == "full" else tangent.apply(M))
         return Q, tangent.block
 
     # ---------------------------------------------------------------------------------------------- integrate

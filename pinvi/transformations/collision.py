@@ -42,6 +42,12 @@ from pinvi.errors import NonFiniteError, check_finite
 from pinvi.kinematics import Needs
 from pinvi.transformations.base import Transformation
 
+# [n, vec(p nᵀ)] · (C J) = nᵀ J_lin + (p × n)ᵀ J_ang: rows 3 + 3 j + k of C hold ε_ijk on the angular rows
+_C = np.zeros((12, 6))
+_C[:3, :3] = np.eye(3)
+for _i, _j, _k, _s in [(0, 1, 2, 1), (0, 2, 1, -1), (1, 2, 0, 1), (1, 0, 2, -1), (2, 0, 1, 1), (2, 1, 0, -1)]:
+    _C[3 + 3 * _j + _k, 3 + _i] = _s
+
 # ============================================================================================ obstacles
 
 
@@ -199,7 +205,10 @@ def convex_hull(vertices, what="vertices"):
     bvh.beginModel(0, len(V))
     bvh.addVertices(np.ascontiguousarray(V))
     bvh.endModel()
-    bvh.buildConvexHull(True, "Qt")
+    try:
+        bvh.buildConvexHull(True, "Qt")
+    except RuntimeError as exc:                                     # e.g. "Too many neighbors."
+        raise ValueError(f"{what}: coal could not build a convex hull: {str(exc).splitlines()[-1]}") from None
     hull = bvh.convex
     if hull is None or hull.num_points < 4:
         raise ValueError(f"{what}: coal could not build a convex hull")
@@ -257,10 +266,60 @@ def _bounding_sphere(geom):
     return np.zeros(3), np.inf
 
 
-class _RobotGeometry:
-    """A robot's collision GeometryModel with meshes replaced by convex hulls (built once per robot)."""
+def _capsules_from_capped_cylinders(gm):
+    """Replace each Cylinder capped by two Spheres of its radius at its end centres (same parent joint) by one
+    Capsule; the spheres are dropped. The union is exactly the capsule (up to the URDF's rounding)."""
+    objs = list(gm.geometryObjects)
+    spheres = [i for i, o in enumerate(objs) if isinstance(o.geometry, coal.Sphere)]
+    drop, replace = set(), {}
+    for i, o in enumerate(objs):
+        cyl = o.geometry
+        if not isinstance(cyl, coal.Cylinder):
+            continue
+        r, hl = cyl.radius, cyl.halfLength
+        tol = 1e-4 + 1e-3 * r
+        ends = [o.placement.act(np.array([0.0, 0.0, s * hl])) for s in (-1.0, 1.0)]
+        caps = []
+        for end in ends:
+            match = [j for j in spheres if j not in drop and j not in caps
+                     and objs[j].parentJoint == o.parentJoint and abs(objs[j].geometry.radius - r) <= tol
+                     and np.linalg.norm(objs[j].placement.translation - end) <= tol]
+            if match:
+                caps.append(match[0])
+        if len(caps) == 2:
+            drop.update(caps)
+            replace[i] = coal.Capsule(r, 2 * hl)
+    if not replace:
+        return gm
+    out = pin.GeometryModel()
+    for i, o in enumerate(objs):
+        if i in drop:
+            continue
+        o = pin.GeometryObject(o)
+        if i in replace:
+            o.geometry = replace[i]
+        out.addGeometryObject(o)
+    return out
 
-    def __init__(self, robot):
+
+PRISM_SIDES = 32
+
+
+def cylinder_prism(radius, length, sides=PRISM_SIDES):
+    """coal.Convex prism circumscribing a z-axis cylinder (radius grows by 1/cos(π/sides) − 1 = 0.48 %)."""
+    th = 2 * np.pi * np.arange(sides) / sides
+    rc = radius / np.cos(np.pi / sides)
+    ring = np.c_[rc * np.cos(th), rc * np.sin(th)]
+    V = np.concatenate([np.c_[ring, np.full(sides, z)] for z in (-length / 2, length / 2)])
+    return convex_hull(V, "cylinder prism")
+
+
+class _RobotGeometry:
+    """A robot's collision GeometryModel prepared for signed distances (built once per robot and option):
+    meshes → convex hulls; with `capsules`, capped cylinders → capsules; with cylinders="prism", the
+    remaining cylinders → circumscribed prisms."""
+
+    def __init__(self, robot, capsules=True, cylinders="prism"):
         m = robot.model
         gm = robot.geometry_model("collision")
         if gm.ngeoms == 0:
@@ -276,6 +335,12 @@ class _RobotGeometry:
                                              f"collision mesh of {o.name!r}")
                 except ValueError as exc:
                     warnings.warn(f"{exc}: kept as a mesh (unsigned distance, slower)", stacklevel=3)
+        if capsules:
+            gm = _capsules_from_capped_cylinders(gm)
+        if cylinders == "prism":
+            for o in gm.geometryObjects:
+                if isinstance(o.geometry, coal.Cylinder):
+                    o.geometry = cylinder_prism(o.geometry.radius, 2 * o.geometry.halfLength)
         self.gmodel = gm
         self.names = [o.name for o in gm.geometryObjects]
         self.links = [m.frames[o.parentFrame].name for o in gm.geometryObjects]
@@ -285,12 +350,15 @@ class _RobotGeometry:
 _GEOMETRY_CACHE = weakref.WeakKeyDictionary()
 
 
-def robot_geometry(robot):
-    """The cached hull-converted collision geometry of `robot` (built on first use)."""
-    g = _GEOMETRY_CACHE.get(robot)
-    if g is None:
-        g = _GEOMETRY_CACHE[robot] = _RobotGeometry(robot)
-    return g
+def robot_geometry(robot, capsules=True, cylinders="prism"):
+    """The cached prepared collision geometry of `robot` (built on first use, per option values)."""
+    if cylinders not in ("prism", "exact"):
+        raise ValueError(f"cylinders must be 'prism' or 'exact', got {cylinders!r}")
+    per_robot = _GEOMETRY_CACHE.setdefault(robot, {})
+    key = (bool(capsules), cylinders)
+    if key not in per_robot:
+        per_robot[key] = _RobotGeometry(robot, *key)
+    return per_robot[key]
 
 
 def _close(name, valid):
@@ -312,10 +380,21 @@ class CollisionDistance(Transformation):
         robot's SRDF; without an SRDF only the same-joint filter applies).
     margin: clip every distance at this value (> 0; default inf): T = min(d, margin).
     mode: "min" (dim 1) or "pairs" (dim P, see `pair_names`).
+    capsules: replace each cylinder capped by two spheres of its radius (Panda's panda_collision.urdf) by
+        one exact coal.Capsule (fewer pairs; capsule distances are closed-form or GJK on a segment, while
+        EPA on a cylinder is unreliable in coal 3.0: wrong by > 2 mm for ~4 % of penetrating pairs).
+    cylinders: "prism" (default) replaces the remaining robot cylinders (e.g. Talos's wrist discs) by
+        circumscribed 32-sided prisms (0.48 % larger radius): polytopes give exact witness points, while
+        GJK on a cylinder leaves ~1e-5 errors in the normal near contact and EPA can fail; "exact" keeps them.
+    gjk_tolerance, epa_tolerance: coal's convergence tolerances (coal's defaults are 1e-6). Tight values
+        make the distances of curved shapes (cylinders, capsules) accurate to ~1e-12 so that the gradient
+        matches finite differences; an EPA run that fails at the tight tolerance (coal returns −DBL_MAX)
+        is redone with 1e-6, and a second failure raises NonFiniteError.
     """
 
     def __init__(self, robot, obstacles=(), *, links=None, self_collision=False, srdf=None,
-                 margin=np.inf, mode="min", name=None):
+                 margin=np.inf, mode="min", capsules=True, cylinders="prism", gjk_tolerance=1e-12,
+                 epa_tolerance=1e-10, name=None):
         if mode not in ("min", "pairs"):
             raise ValueError(f"mode must be 'min' or 'pairs', got {mode!r}")
         try:
@@ -324,13 +403,16 @@ class CollisionDistance(Transformation):
             raise ValueError(f"margin must be a positive number or inf, got {margin!r}") from None
         if not margin > 0:                                          # also rejects NaN
             raise ValueError(f"margin must be > 0 (or inf), got {margin!r}")
+        self.gjk_tolerance = _positive("gjk_tolerance", gjk_tolerance)
+        self.epa_tolerance = _positive("epa_tolerance", epa_tolerance)
         if isinstance(obstacles, (Obstacle, dict)):
             obstacles = [obstacles]
         self.obstacles = [obstacle(o) for o in obstacles]
         if not self.obstacles and not self_collision:
             raise ValueError("CollisionDistance needs obstacles or self_collision=True")
         self.robot, self.mode, self.margin, self.self_collision = robot, mode, margin, bool(self_collision)
-        base = robot_geometry(robot)
+        base = robot_geometry(robot, capsules, cylinders)
+        self.capsules, self.cylinders = bool(capsules), cylinders
         self._nq, self._nv, self._njoints = base.nq, base.nv, base.njoints
 
         # ---- robot geometries paired with the obstacles
@@ -340,12 +422,11 @@ class CollisionDistance(Transformation):
             if isinstance(links, str):
                 links = [links]
             valid = sorted(set(base.links), key=base.links.index)
-            robot_ids = []
             for link in links:
                 if link not in valid:
                     raise KeyError(f"robot {robot.name!r} has no link {link!r} with collision geometry"
                                    + _close(link, valid))
-                robot_ids += [i for i, l in enumerate(base.links) if l == link and i not in robot_ids]
+            robot_ids = [i for i, l in enumerate(base.links) if l in set(links)]        # model order
 
         # ---- the GeometryModel: the robot's objects (geometries shared with the cache) + obstacles
         gm = pin.GeometryModel()
@@ -402,13 +483,16 @@ class CollisionDistance(Transformation):
             c, r = _bounding_sphere(o.geometry)
             self._radius[g] = r
             self._center_in_joint[g] = np.append(o.placement.act(c), 1.0)
+        self._floor = (-(self._radius[self._first] + self._radius[self._second]) - 1e-9).tolist()
+        self._prune = self.n_pairs > 150       # else all pairs in one pass (cheaper for a few obstacles)
         m = robot.model
-        self._support = np.zeros((m.njoints, m.nv))                      # 1 on the columns moving joint j
+        support = np.zeros((m.njoints, m.nv))                            # 1 on the columns moving joint j
         for j in range(1, m.njoints):
             for s in m.supports[j]:
                 if s > 0:
                     jm = m.joints[s]
-                    self._support[j, jm.idx_v:jm.idx_v + jm.nv] = 1.0
+                    support[j, jm.idx_v:jm.idx_v + jm.nv] = 1.0
+        self._mask1, self._mask2 = support[self._joint1], support[self._joint2]      # (P, nv)
 
     # ------------------------------------------------------------------------------------------ API
     def set_obstacle_pose(self, index, center, rotation=None):
@@ -436,12 +520,16 @@ class CollisionDistance(Transformation):
     def start(self, kin):
         self._check_model(kin.robot.model)
         N, nv = kin.N, kin.robot.nv
-        return {
-            "values": np.full((N, self.dim), self.margin),
-            "grad": np.zeros((N, self.dim, nv)),
-            "gdata": pin.GeometryData(self.gmodel),        # fresh: matches the final GeometryModel
-            "model": kin.robot.model,
-        }
+        gd = pin.GeometryData(self.gmodel)                 # fresh: matches the final GeometryModel
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            for req in gd.distanceRequests:
+                req.gjk_tolerance, req.epa_tolerance = self.gjk_tolerance, self.epa_tolerance
+                # no warm start from the previous call: T(x) must not depend on the batch order
+                req.enable_cached_gjk_guess = False
+                req.gjk_initial_guess = coal.GJKInitialGuess.DefaultGuess
+        return {"values": np.full((N, self.dim), self.margin), "grad": np.zeros((N, self.dim, nv)),
+                "gdata": gd, "model": kin.robot.model}
 
     def _lower_bounds(self, data):
         """Bounding-sphere lower bounds of every pair's distance (P,)."""
@@ -451,13 +539,40 @@ class CollisionDistance(Transformation):
         a, b = self._first, self._second
         return np.linalg.norm(W[a] - W[b], axis=1) - self._radius[a] - self._radius[b]
 
+    def _plausible(self, k, d):
+        # a signed distance of shapes inside spheres of radii r1, r2 is ≥ −(r1 + r2) (coal's EPA failure
+        # returns −DBL_MAX); NaN fails the comparison
+        return self._floor[k] <= d < 1e100
+
     def _result(self, gm, gd, k):
-        res = pin.computeDistance(gm, gd, int(k))
+        """(distance, DistanceResult) of pair k, redone at coal's default tolerances if implausible."""
+        k = int(k)
+        res = pin.computeDistance(gm, gd, k)
         d = res.min_distance
-        if not np.isfinite(d):
-            a, b = self.pair_names[k]
-            raise NonFiniteError(f"coal returned a non-finite distance for the pair ({a}, {b})")
+        if not self._plausible(k, d):
+            req = gd.distanceRequests[k]
+            req.gjk_tolerance, req.epa_tolerance = 1e-6, 1e-6
+            try:
+                res = pin.computeDistance(gm, gd, k)
+            finally:
+                req.gjk_tolerance, req.epa_tolerance = self.gjk_tolerance, self.epa_tolerance
+            d = res.min_distance
+            if not self._plausible(k, d):
+                a, b = self.pair_names[k]
+                raise NonFiniteError(f"coal failed on the pair ({a}, {b}): distance {d}")
         return d, res
+
+    def _min_pruned(self, gm, gd, data):
+        """Closest pair below the margin, visiting pairs by increasing bounding-sphere lower bound."""
+        lb = self._lower_bounds(data)
+        best, best_k, best_res = self.margin, -1, None
+        for k in np.argsort(lb).tolist():
+            if lb[k] >= best:
+                break
+            d, res = self._result(gm, gd, k)
+            if d < best:
+                best, best_k, best_res = d, k, res
+        return best, best_k, best_res
 
     def visit(self, state, n, model, data):
         if model is not state["model"]:
@@ -465,43 +580,51 @@ class CollisionDistance(Transformation):
             state["model"] = model
         gm, gd, margin = self.gmodel, state["gdata"], self.margin
         pin.updateGeometryPlacements(model, data, gm, gd)
-        hits = []                                   # (output row, pair k, DistanceResult)
+        rows, ks, hits = [], [], []                 # output row, pair index, DistanceResult
         if self.mode == "min":
-            lb = self._lower_bounds(data)
-            best, best_k, best_res = margin, -1, None
-            for k in np.argsort(lb):
-                if lb[k] >= best:
-                    break
-                d, res = self._result(gm, gd, k)
-                if d < best:
-                    best, best_k, best_res = d, k, res
+            if self._prune:
+                best, best_k, best_res = self._min_pruned(gm, gd, data)
+            else:
+                best_k = pin.computeDistances(gm, gd)                  # all pairs in C++: the argmin
+                best_res = gd.distanceResults[best_k]
+                best = best_res.min_distance
+                if not self._plausible(best_k, best):                  # rare: redo pair by pair
+                    best, best_k, best_res = self._min_pruned(gm, gd, data)
+                elif best >= margin:
+                    best, best_k = margin, -1
             state["values"][n, 0] = best
             if best_k >= 0:
-                hits.append((0, best_k, best_res))
+                rows, ks, hits = [0], [best_k], [best_res]
         else:
             values = state["values"][n]
-            if np.isinf(margin):
-                candidates = range(self.n_pairs)
+            if self._prune and margin < np.inf:
+                candidates = [(k, pin.computeDistance(gm, gd, k))
+                              for k in np.flatnonzero(self._lower_bounds(data) < margin).tolist()]
             else:
-                candidates = np.flatnonzero(self._lower_bounds(data) < margin)
-            for k in candidates:
-                d, res = self._result(gm, gd, k)
+                pin.computeDistances(gm, gd)                           # all pairs in one C++ pass
+                candidates = enumerate(gd.distanceResults)
+            for k, res in candidates:
+                d = res.min_distance
+                if not self._plausible(k, d):
+                    d, res = self._result(gm, gd, k)
                 if d < margin:
                     values[k] = d
-                    hits.append((k, k, res))
+                    ks.append(k)
+                    hits.append(res)
+            rows = ks
         if not hits:
             return
-        rows = np.array([h[0] for h in hits])
-        ks = np.array([h[1] for h in hits])
-        nrm = np.array([h[2].normal for h in hits], dtype=float)                  # (K, 3)
-        p1 = np.array([h[2].getNearestPoint1() for h in hits], dtype=float)
-        p2 = np.array([h[2].getNearestPoint2() for h in hits], dtype=float)
-        if not (np.all(np.isfinite(nrm)) and np.all(np.isfinite(p1)) and np.all(np.isfinite(p2))):
+        K = len(hits)
+        w = np.concatenate([a for h in hits for a in (h.normal, h.getNearestPoint1(), h.getNearestPoint2())])
+        w = w.reshape(K, 3, 3)                                          # (n, p1, p2) per hit
+        if not np.all(np.isfinite(w)):
             raise NonFiniteError("coal returned non-finite witness points or normals")
-        J = data.J                                                                  # WORLD, (6, nv)
-        w1 = np.concatenate([nrm, np.cross(p1, nrm)], axis=1) @ J                   # nᵀ J_p1 (unmasked)
-        w2 = np.concatenate([nrm, np.cross(p2, nrm)], axis=1) @ J
-        state["grad"][n, rows] = w2 * self._support[self._joint2[ks]] - w1 * self._support[self._joint1[ks]]
+        # nᵀ J_p = nᵀ J^W_lin + (p × n)ᵀ J^W_ang = [n, vec(p nᵀ)] · (C J^W)   (J^W: WORLD joint Jacobian)
+        F = np.empty((K, 2, 12))
+        F[:, :, :3] = w[:, None, 0]
+        F[:, :, 3:] = (w[:, 1:, :, None] * w[:, None, 0, None, :]).reshape(K, 2, 9)
+        G = F @ (_C @ data.J)                                           # (K, 2, nv): nᵀ J_p1, nᵀ J_p2
+        state["grad"][n, rows] = G[:, 1] * self._mask2[ks] - G[:, 0] * self._mask1[ks]
 
     # ------------------------------------------------------------------------------------------ value
     def evaluate(self, kin):

@@ -1,0 +1,444 @@
+"""Common machinery of the mixture families: weights, base Gaussians, sampling, densities, save/load.
+
+Every component k of a mixture is a smooth, invertible, volume-preserving map T_k of a base Gaussian
+y ~ N(0, L_k L_kᵀ) (y = L_k η, η ~ N(0, I)):
+
+    x = T_k(y),    log q_k(x) = log N(T_k⁻¹(x) | 0, L_k L_kᵀ)    (|det ∂T_k/∂y| = 1).
+
+For a Gaussian component T_k(y) = μ_k + y; for a banana component see `pinvi.mixtures.banana`.
+A subclass supplies the map (`_warp`), its inverse (`_unwarp`) and their vector-Jacobian products;
+this class does the rest (weights, Cholesky factors, log-sum-exp, gradients, sampling, files).
+
+Parameters (`params`, a dict of unconstrained float arrays):
+
+- ``logits`` (K,): the weights are softmax(logits);
+- ``means`` (K, D);
+- ``chol_raw`` (K, D, D) for ``covariance_type="full"``: the strictly lower triangle holds the
+  off-diagonal entries of L_k, the diagonal holds log diag(L_k); the upper triangle is ignored (its
+  gradient is zero); or ``log_std`` (K, D) for ``covariance_type="diag"``: L_k = diag(exp(log_std_k));
+- plus the family's own parameters (bananas: ``kappa`` (K, D−1), ``bend_axis`` (K, D)).
+
+`params` returns the live storage dict: an optimiser updates its arrays in place
+(``p = m.params; p["means"] -= lr * g["means"]``) or calls `set_params(new)`, which copies values into
+the same arrays. Every derived quantity (`weights`, `chol`, ...) is recomputed from `params` on access,
+so in-place updates take effect immediately.
+"""
+
+import numpy as np
+
+from ..errors import NonFiniteError, check_batch, check_finite
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+_CHUNK_ELEMENTS = 1 << 16          # K · rows · D entries per block of X (cache-sized intermediates) ...
+_MIN_ROWS = 64                    # ... but at least this many rows (long inner loops for broadcasting)
+_METADATA_KEYS = ("problem", "seed", "q_ref")
+
+
+def log_softmax(logits):
+    a = np.asarray(logits, dtype=float)
+    m = np.max(a)
+    s = a - m
+    return s - np.log(np.sum(np.exp(s)))
+
+
+def _logsumexp0(A):
+    """Log-sum-exp over axis 0 of (K, N), safe when a column is all −inf. Returns (N,), and the shift."""
+    m = np.max(A, axis=0)
+    m = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore"):
+        return m + np.log(np.sum(np.exp(A - m), axis=0)), m
+
+
+def _check_metadata(metadata):
+    out = {}
+    if metadata is None:
+        return out
+    if not isinstance(metadata, dict):
+        raise ValueError(f"metadata must be a dict with keys among {_METADATA_KEYS}, got {type(metadata)}")
+    for key, value in metadata.items():
+        if key not in _METADATA_KEYS:
+            raise ValueError(f"metadata key {key!r} is not one of {_METADATA_KEYS}")
+        if value is None:
+            continue
+        if key == "problem":
+            if not isinstance(value, (str, np.str_)):
+                raise ValueError(f"metadata['problem'] must be a str, got {type(value)}")
+            out[key] = str(value)
+        elif key == "seed":
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"metadata['seed'] must be an int, got {value!r}")
+            out[key] = int(value)
+        else:
+            q = check_finite("metadata['q_ref']", value)
+            if q.ndim != 1:
+                raise ValueError(f"metadata['q_ref'] must be a 1-D array, got shape {q.shape}")
+            out[key] = q.copy()
+    return out
+
+
+class Mixture:
+    """Base class of the mixture families (do not instantiate directly)."""
+
+    family = None
+    _family_keys = ()        # names of the family's own entries of `params`
+
+    # ------------------------------------------------------------------ construction
+    def __init__(self, means, chol=None, weights=None, logits=None, covariance_type="full",
+                 metadata=None):
+        means = np.array(means, dtype=float)
+        if means.ndim != 2:
+            raise ValueError(f"means must have shape (K, D), got shape {means.shape}")
+        K, D = means.shape
+        if K < 1:
+            raise ValueError(f"a mixture needs n_components K >= 1, got means of shape {means.shape}")
+        if D < 1:
+            raise ValueError(f"means must have at least one column (dimension D >= 1), got {means.shape}")
+        check_finite("means", means)
+        if covariance_type not in ("full", "diag"):
+            raise ValueError(f"covariance_type must be 'full' or 'diag', got {covariance_type!r}")
+        self.covariance_type = covariance_type
+
+        if weights is not None and logits is not None:
+            raise ValueError("give weights or logits, not both")
+        if logits is not None:
+            logits = check_finite("logits", logits).copy()
+            if logits.shape != (K,):
+                raise ValueError(f"logits must have shape ({K},) to match means, got {logits.shape}")
+        elif weights is not None:
+            w = check_finite("weights", weights)
+            if w.shape != (K,):
+                raise ValueError(f"weights must have shape ({K},) to match means, got {w.shape}")
+            if np.any(w <= 0):
+                raise ValueError(f"weights must be positive, got min {w.min()}")
+            if abs(w.sum() - 1.0) > 1e-6:
+                raise ValueError(f"weights must sum to 1, got sum {w.sum()}")
+            logits = np.log(w)
+        else:
+            logits = np.zeros(K)
+
+        if chol is None:
+            chol = np.broadcast_to(np.eye(D), (K, D, D))
+        chol = check_finite("chol", chol)
+        if chol.shape != (K, D, D):
+            raise ValueError(f"chol must have shape ({K}, {D}, {D}) to match means, got {chol.shape}")
+        iu = np.triu_indices(D, 1)
+        if np.any(chol[:, iu[0], iu[1]] != 0.0):
+            raise ValueError("chol must be lower-triangular (Σ_k = chol_k chol_kᵀ); its upper triangle is not 0")
+        diag = np.diagonal(chol, axis1=1, axis2=2)
+        if np.any(diag <= 0):
+            k, i = np.argwhere(diag <= 0)[0]
+            raise ValueError(f"chol[{k}] has a non-positive diagonal entry chol[{k}, {i}, {i}] = {diag[k, i]}: "
+                             "a Cholesky factor needs a positive diagonal")
+        params = {"logits": logits, "means": means}
+        if covariance_type == "full":
+            raw = np.tril(chol, -1).copy()
+            raw[:, np.arange(D), np.arange(D)] = np.log(diag)
+            params["chol_raw"] = raw
+        else:
+            il = np.tril_indices(D, -1)
+            if np.any(chol[:, il[0], il[1]] != 0.0):
+                raise ValueError("covariance_type='diag' needs a diagonal chol; its lower triangle is not 0")
+            params["log_std"] = np.log(diag).copy()
+        self._params = params
+        self.metadata = _check_metadata(metadata)
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def params(self):
+        """The live dict of unconstrained parameter arrays (update in place or through `set_params`)."""
+        return self._params
+
+    def get_params(self):
+        """A deep copy of `params`."""
+        return {k: v.copy() for k, v in self._params.items()}
+
+    def set_params(self, new):
+        """Copy the arrays of `new` (same keys and shapes as `params`; a subset is fine) into `params`."""
+        for key, value in new.items():
+            if key not in self._params:
+                raise KeyError(f"unknown parameter {key!r}; the parameters are {list(self._params)}")
+            value = np.asarray(value, dtype=float)
+            if value.shape != self._params[key].shape:
+                raise ValueError(f"parameter {key!r} must have shape {self._params[key].shape}, got {value.shape}")
+            self._params[key][...] = value
+
+    def copy(self):
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new._params = self.get_params()
+        new.metadata = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.metadata.items()}
+        return new
+
+    def check_params_finite(self):
+        """Raise NonFiniteError naming the mixture parameter that holds a NaN or an infinity."""
+        for key, value in self._params.items():
+            if not np.all(np.isfinite(value)):
+                raise NonFiniteError(f"mixture parameter {key!r} has non-finite entries "
+                                     f"(the {self.family} mixture's own numbers went non-finite)")
+
+    @property
+    def n_components(self):
+        return self._params["means"].shape[0]
+
+    @property
+    def dim(self):
+        return self._params["means"].shape[1]
+
+    @property
+    def logits(self):
+        return self._params["logits"]
+
+    @property
+    def log_weights(self):
+        return log_softmax(self._params["logits"])
+
+    @property
+    def weights(self):
+        return np.exp(self.log_weights)
+
+    @property
+    def means(self):
+        """Component locations μ_k (K, D) (for bananas the μ of x = μ + U f(U L η), not E[x])."""
+        return self._params["means"]
+
+    def _log_diag(self):
+        if self.covariance_type == "full":
+            return np.diagonal(self._params["chol_raw"], axis1=1, axis2=2)
+        return self._params["log_std"]
+
+    @property
+    def chol(self):
+        """The lower-triangular Cholesky factors L_k (K, D, D), positive diagonal."""
+        K, D = self.n_components, self.dim
+        with np.errstate(over="ignore"):
+            d = np.exp(self._log_diag())
+        if self.covariance_type == "full":
+            L = np.tril(self._params["chol_raw"], -1)
+        else:
+            L = np.zeros((K, D, D))
+        L[:, np.arange(D), np.arange(D)] = d
+        return L
+
+    @property
+    def covariances(self):
+        """L_k L_kᵀ (K, D, D): the covariance of a Gaussian component, of the base Gaussian of a banana."""
+        L = self.chol
+        return L @ L.transpose(0, 2, 1)
+
+    def _factors(self):
+        """(L, L⁻¹, log diag L) with L⁻¹ lower-triangular."""
+        L = self.chol
+        logd = self._log_diag()
+        if self.covariance_type == "diag":
+            D = self.dim
+            Linv = np.zeros_like(L)
+            with np.errstate(over="ignore"):
+                Linv[:, np.arange(D), np.arange(D)] = np.exp(-logd)
+        else:
+            with np.errstate(all="ignore"):
+                Linv = np.tril(np.linalg.inv(L))
+        return L, Linv, logd
+
+    def _raw_chol_grad(self, gL, L):
+        """Chain a gradient wrt the lower triangle of L (K, D, D) to the unconstrained parameter."""
+        D = self.dim
+        gdiag = np.diagonal(gL, axis1=1, axis2=2) * np.diagonal(L, axis1=1, axis2=2)
+        if self.covariance_type == "diag":
+            return "log_std", gdiag
+        g = np.tril(gL, -1)
+        g[:, np.arange(D), np.arange(D)] = gdiag
+        return "chol_raw", g
+
+    # ------------------------------------------------------------------ family hooks
+    # Internally points are stored column-wise: a batch is (B, D, M) with B = K (one slab per
+    # component) or 1, and per-component arrays are columns (K, D, 1) broadcasting along the samples
+    # (or (1, D, M) when every sample has its own component, as in `sample`).
+    def _component_arrays(self):
+        """Per-component arrays the warp needs: dict of arrays with leading dimension K."""
+        return {"means": self._params["means"]}
+
+    def _warp(self, Y, P):
+        """x = T(y) for base points Y (B, D, M), P from `_P_cols`. Returns (X, cache for `_warp_vjp`)."""
+        raise NotImplementedError
+
+    def _warp_vjp(self, G, cache, P):
+        """Given G = ∂ℓ/∂x (K, D, S): return (∂ℓ/∂y (K, D, S), dict of the gradients wrt the family's own
+        parameters summed over the samples; 'means' excluded: its gradient is Σ_s G)."""
+        raise NotImplementedError
+
+    def _unwarp(self, XT, P, Linv):
+        """z = L_k⁻¹ T_k⁻¹(x) for every component: XT (D, N), P columns (K, D, 1), Linv (K, D, D).
+        Returns (Z (K, D, N), cache for `_unwarp_vjp`)."""
+        raise NotImplementedError
+
+    def _unwarp_vjp(self, Gy, cache, P, wn=None):
+        """Given Gy = ∂ℓ/∂y (K, D, N) at fixed x (y = T_k⁻¹(x)): return (Σ_k ∂ℓ/∂x through component k,
+        (D, N); and, if per-sample weights wn (N,) are given, the dict of Σ_n wn ∂ℓ/∂λ_k through T_k⁻¹
+        for 'means' and the family's own parameters, else None)."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ densities
+    def _P_cols(self):
+        return {k: v.reshape(v.shape[0], int(np.prod(v.shape[1:])), 1)
+                for k, v in self._component_arrays().items()}
+
+    def _comp_terms(self, XT, factors, P):
+        """log q_j(x_n) (K, N) for XT (D, N), with z = L⁻¹ y (K, D, N) and the unwarp cache."""
+        L, Linv, logd = factors
+        Z, ucache = self._unwarp(XT, P, Linv)
+        lq = (-0.5 * self.dim * LOG_2PI - logd.sum(1))[:, None] - 0.5 * np.einsum("kdn,kdn->kn", Z, Z)
+        return lq, Z, ucache
+
+    def _chunks(self, N, elements=None):
+        """Blocks of samples whose (K, D, rows) intermediates stay cache-sized."""
+        elements = _CHUNK_ELEMENTS if elements is None else elements
+        size = max(_MIN_ROWS, elements // max(1, self.n_components * self.dim))
+        return [slice(i, min(N, i + size)) for i in range(0, N, size)]
+
+    def _density_pass(self, X, factors, P, grad=True, wn=None):
+        """log q(x_n) (N,) and, if grad, ∇_x log q (N, D); if per-sample weights wn (N,) are given, also
+        the score sums Σ_n wn ∂ log q(x_n)/∂λ at fixed x, as (c, gL, family) with c_j = Σ_n wn r_nj
+        (the logits' part is c − π Σ wn), gL (K, D, D) the part wrt L at fixed y, and the dict of the
+        other parameters' parts (means and the family's own)."""
+        L, Linv, logd = factors
+        lw = self.log_weights
+        N, D = X.shape
+        K = self.n_components
+        XT = np.ascontiguousarray(X.T)
+        log_q = np.empty(N)
+        gx = np.empty((D, N)) if grad else None
+        score = None
+        if wn is not None:
+            c = np.zeros(K)
+            gL = np.zeros((K, D, D))
+            fam = {}
+        LinvT = np.ascontiguousarray(Linv.transpose(0, 2, 1))
+        for sl in self._chunks(N):
+            lq, Z, uc = self._comp_terms(XT[:, sl], factors, P)
+            A = lw[:, None] + lq
+            v, _ = _logsumexp0(A)
+            log_q[sl] = v
+            if not grad:
+                continue
+            R = np.exp(A - v)
+            Gh = LinvT @ Z
+            Gh *= -R[:, None, :]                                  # r_nj ∂ log q_j(x_n)/∂y
+            w = None if wn is None else wn[sl]
+            gx[:, sl], sc = self._unwarp_vjp(Gh, uc, P, w)
+            if wn is not None:
+                c += R @ w
+                Z *= w                                            # Z is not needed unweighted any more
+                gL -= Gh @ Z.transpose(0, 2, 1)                   # Σ_n c_nj L⁻ᵀ z zᵀ = −Σ_n w ĝ_y zᵀ
+                for key, g in sc.items():
+                    fam[key] = fam[key] + g if key in fam else g
+        if wn is not None:
+            gL[:, np.arange(D), np.arange(D)] -= c[:, None] * np.exp(-logd)
+            score = (c, gL, fam)
+        return log_q, (gx.T if grad else None), score
+
+    def component_log_prob(self, X):
+        """log q_k(x_n) without the weights, (N, K)."""
+        X = check_batch("X", X, self.dim)
+        factors, P = self._factors(), self._P_cols()
+        out = np.empty((X.shape[0], self.n_components))
+        with np.errstate(over="ignore", invalid="ignore"):
+            for sl in self._chunks(X.shape[0]):
+                out[sl] = self._comp_terms(np.ascontiguousarray(X[sl].T), factors, P)[0].T
+        return out
+
+    def log_prob(self, X):
+        """log q(x_n) = logsumexp_k (log π_k + log q_k(x_n)), (N,)."""
+        X = check_batch("X", X, self.dim)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self._density_pass(X, self._factors(), self._P_cols(), grad=False)[0]
+
+    def predict_proba(self, X):
+        """Responsibilities π_k q_k(x_n) / q(x_n), (N, K)."""
+        A = self.component_log_prob(X).T + self.log_weights[:, None]
+        lse = _logsumexp0(A)[0]
+        return np.exp(A - lse).T
+
+    def log_prob_and_grad(self, X):
+        """(log q(x_n) (N,), ∂ log q / ∂x (N, D))."""
+        X = check_batch("X", X, self.dim)
+        with np.errstate(over="ignore", invalid="ignore"):
+            v, g, _ = self._density_pass(X, self._factors(), self._P_cols())
+        return v, g
+
+    # ------------------------------------------------------------------ sampling
+    def reparameterize(self, eta):
+        """Component k's reparameterised map of η: eta (K, S, D) ~ N(0, I) → x (K, S, D)."""
+        eta = np.asarray(eta, dtype=float)
+        K, D = self.n_components, self.dim
+        if eta.ndim != 3 or eta.shape[0] != K or eta.shape[2] != D:
+            raise ValueError(f"eta must have shape ({K}, S, {D}), got {eta.shape}")
+        Y = self.chol @ eta.transpose(0, 2, 1)
+        return self._warp(Y, self._P_cols())[0].transpose(0, 2, 1)
+
+    def sample(self, n, rng=None, return_labels=False):
+        """n samples x ~ q, (n, D); with return_labels=True also the component of each, (n,) int."""
+        if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"n must be a non-negative int, got {n!r}")
+        rng = np.random.default_rng() if rng is None else rng
+        K, D = self.n_components, self.dim
+        n = int(n)
+        labels = rng.choice(K, size=n, p=self.weights)
+        eta = rng.standard_normal((n, D))
+        L = self.chol
+        comp = self._component_arrays()
+        X = np.empty((n, D))
+        size = max(1, _CHUNK_ELEMENTS // (D * D))
+        for i in range(0, n, size):
+            lab = labels[i:i + size]
+            Y = np.einsum("nab,nb->an", L[lab], eta[i:i + size])[None]
+            P = {k: v[lab].reshape(len(lab), int(np.prod(v.shape[1:]))).T[None] for k, v in comp.items()}
+            X[i:i + size] = self._warp(Y, P)[0][0].T
+        return (X, labels) if return_labels else X
+
+    # ------------------------------------------------------------------ files
+    def _family_fields(self):
+        return {}
+
+    def save(self, path, metadata=None):
+        """Write an .npz file (numpy appends '.npz' to a path without it). Fields: family, weights (K,),
+        means (K, D), chol (K, D, D) [+ kappa (K, D−1), bend_axis (K, D) for bananas]
+        [+ covariance_type = 'diag' for diagonal mixtures] [+ problem, seed, q_ref from metadata].
+        `metadata` entries are merged over `self.metadata`."""
+        meta = dict(self.metadata)
+        meta.update(_check_metadata(metadata))
+        fields = {"family": np.array(self.family), "weights": self.weights, "means": self.means.copy(),
+                  "chol": self.chol}
+        fields.update(self._family_fields())
+        if self.covariance_type == "diag":
+            fields["covariance_type"] = np.array("diag")
+        for key, value in meta.items():
+            fields[key] = np.asarray(value)
+        np.savez(path, **fields)
+
+    @classmethod
+    def load(cls, path):
+        """Read a file written by `save` (any family through `Mixture.load` / `pinvi.mixtures.load`)."""
+        from . import FAMILIES
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+        if "family" not in data:
+            raise ValueError(f"{path} has no 'family' field: not a pinvi mixture file")
+        family = str(data["family"])
+        if family not in FAMILIES:
+            raise ValueError(f"{path}: unknown mixture family {family!r} (known: {list(FAMILIES)})")
+        target_cls = FAMILIES[family]
+        if cls is not Mixture and cls is not target_cls:
+            raise ValueError(f"{path} holds a {family} mixture, not a {cls.family} one")
+        meta = {}
+        for key in _METADATA_KEYS:
+            if key in data:
+                v = data[key]
+                meta[key] = str(v) if key == "problem" else int(v) if key == "seed" else v
+        cov = str(data["covariance_type"]) if "covariance_type" in data else "full"
+        kwargs = {k: data[k] for k in target_cls._file_fields}
+        return target_cls(means=data["means"], chol=data["chol"], weights=data["weights"],
+                          covariance_type=cov, metadata=meta, **kwargs)
+
+    def __repr__(self):
+        return (f"{type(self).__name__}(n_components={self.n_components}, dim={self.dim}, "
+                f"covariance_type={self.covariance_type!r})")

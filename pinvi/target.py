@@ -9,6 +9,10 @@ space of the stacked chart Jacobians J̄ of all terms of levels < l,
     N = I − J̄ᵀ (J̄ J̄ᵀ + λ I)⁻¹ J̄),
 terms without a level (priors, joint limits) are neither filtered nor filtering. A filtered gradient is the
 gradient of no density: then `exact_gradient` is False; `log_prob` is always the unfiltered log p̃.
+
+Task parameters: a target built with `task_dim` and `bind` is p̃(x | y); every evaluation takes y (N, task_dim)
+(one row per configuration, or one row for all) and `bind(Y)` sets the experts' per-sample parameters
+(e.g. a frame-position expert's mean) before the terms are evaluated.
 """
 
 import numpy as np
@@ -38,7 +42,7 @@ class Target:
     """Unnormalised density on the chart of a robot, built from terms; batched value and gradient."""
 
     def __init__(self, robot, terms, *, temperature=1.0, projector="exact", damping=1e-6, rcond=1e-9,
-                 name=None):
+                 name=None, task_dim=None, bind=None):
         if not terms:
             raise ValueError("a target needs at least one term")
         if projector not in ("exact", "damped"):
@@ -49,6 +53,10 @@ class Target:
         self.temperature = temperature
         self.projector, self.damping, self.rcond = projector, damping, rcond
         self.evaluations = 0
+        if (task_dim is None) != (bind is None):
+            raise ValueError("a task parameter needs both task_dim and bind (a function Y -> None that sets "
+                             "the experts' per-sample parameters)")
+        self.task_dim, self.bind = task_dim, bind
         names = [t.name for t in self.terms]
         if len(set(names)) != len(names):
             raise ValueError(f"term names must be unique, got {names}")
@@ -93,12 +101,28 @@ class Target:
                 out[at] = Kinematics(robot, Q=Qn, tangent=Tn, needs=needs)
         return out
 
-    def evaluate_terms(self, X, grad=True):
+    def _bind(self, X, y):
+        """Check the task parameters y (N, task_dim) and set the experts' per-sample parameters from them."""
+        if self.task_dim is None:
+            if y is not None:
+                raise ValueError(f"target {self.name!r} has no task parameter, but y was given")
+            return
+        if y is None:
+            raise ValueError(f"target {self.name!r} needs its task parameter y (N, {self.task_dim})")
+        Y = check_batch("y", y, self.task_dim)
+        if Y.shape[0] == 1 and X.shape[0] > 1:
+            Y = np.repeat(Y, X.shape[0], axis=0)
+        if Y.shape[0] != X.shape[0]:
+            raise ValueError(f"y has {Y.shape[0]} rows but x has {X.shape[0]}")
+        self.bind(Y)
+
+    def evaluate_terms(self, X, grad=True, y=None):
         """Per term: (u = T(x) (N, d), log p_m(u) (N,), ∂ log p_m/∂x (N, nv) or None, dT/dx or None).
 
         Values are unscaled by the temperature; dT/dx is kept only for terms whose Jacobian filters others.
         """
         X = check_batch("x", X, self.dim)
+        self._bind(X, y)
         kins = self._kinematics(X)
         out = {}
         for at, (_, members) in self._groups.items():
@@ -119,17 +143,17 @@ class Target:
                 out[t.name] = (u, lp, g, J if grad else None)
         return out
 
-    def log_prob(self, X):
-        """log p̃(x) (unfiltered, tempered by 1/T): (N,)."""
+    def log_prob(self, X, y=None):
+        """log p̃(x) (unfiltered, tempered by 1/T): (N,); y: task parameters (N, task_dim) if the target has them."""
         X = check_batch("x", X, self.dim)
-        terms = self.evaluate_terms(X, grad=False)
+        terms = self.evaluate_terms(X, grad=False, y=y)
         self.evaluations += X.shape[0]
         return sum(lp for _, lp, _, _ in terms.values()) / self._temperature
 
-    def log_prob_and_grad(self, X, filtered=True):
+    def log_prob_and_grad(self, X, filtered=True, y=None):
         """log p̃(x) (N,) and its gradient (N, nv); with priorities and filtered=True, the filtered one."""
         X = check_batch("x", X, self.dim)
-        terms = self.evaluate_terms(X, grad=True)
+        terms = self.evaluate_terms(X, grad=True, y=y)
         self.evaluations += X.shape[0]
         lp = sum(v[1] for v in terms.values())
         if not filtered or self.exact_gradient:
@@ -138,9 +162,9 @@ class Target:
             g = self._filtered_gradient(terms)
         return lp / self._temperature, g / self._temperature
 
-    def cost(self, X):
+    def cost(self, X, y=None):
         """c(x) = −log p̃(x)."""
-        return -self.log_prob(X)
+        return -self.log_prob(X, y=y)
 
     # ------------------------------------------------------------------------------ priorities
     def _filtered_gradient(self, terms):

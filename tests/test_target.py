@@ -121,3 +121,27 @@ def test_success_check_radii():
     th = np.arcsin(0.6)
     ok, per = line.success(np.array([[th, 0.0], [np.arcsin((1.2 + 0.05 * 2.6) / 2), 0.0]]))
     assert per["ee_y"].tolist() == [True, False]
+
+
+def test_task_parameter_sets_per_sample_expert_parameters():
+    r = robot("panda")
+    g = Gaussian(np.zeros(3), std=0.05)
+    def bind(Y):
+        g.mean = Y
+    t = Target(r, [Term(FramePosition("panda_hand_tcp"), g, name="gripper")], task_dim=3, bind=bind)
+    X = np.random.default_rng(0).normal(size=(4, 7)) * 0.3
+    Y = np.random.default_rng(1).uniform(0.2, 0.6, size=(4, 3))
+    lp, grad = t.log_prob_and_grad(X, y=Y)
+    p, J = FramePosition("panda_hand_tcp")(r, X)
+    expected = -0.5 * np.sum((p - Y) ** 2, 1) / 0.05**2 - 1.5 * np.log(2 * np.pi * 0.05**2)
+    np.testing.assert_allclose(lp, expected)
+    np.testing.assert_allclose(grad, np.einsum("nd,ndk->nk", -(p - Y) / 0.05**2, J))
+    np.testing.assert_allclose(t.log_prob(X, y=Y[:1]), t.log_prob(X, y=np.repeat(Y[:1], 4, 0)))
+    with pytest.raises(ValueError, match="needs its task parameter"):
+        t.log_prob(X)
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        t.log_prob(X, y=np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="non-finite"):
+        t.log_prob(X, y=np.full((4, 3), np.nan))
+    with pytest.raises(ValueError, match="has no task parameter"):
+        make_problem("panda7").target.log_prob(X, y=Y)

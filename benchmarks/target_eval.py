@@ -4,7 +4,7 @@ For talos34 and panda7 at N = 1000 configurations (x ~ N(0, 0.1²) in the chart)
 log_prob_and_grad, and a plain loop over the same configurations making exactly the Pinocchio calls the
 target needs (computeJointJacobians, getFrameJacobian and the placement of every frame its terms use,
 jacobianCenterOfMass and the CoM), with outputs copied into preallocated arrays. Both are timed in the same
-run, best of `--repeats`; the ratio is target / bare (goal ≤ 1.5).
+run, interleaved, best of `--repeats` each; the ratio is target / bare (goal ≤ 1.5).
 
     python benchmarks/target_eval.py [--n 1000] [--repeats 7] [--problems talos34 panda7] [--json out.json]
 """
@@ -60,8 +60,10 @@ def measure(name, n, repeats, seed=0):
     fids = [robot.frame_id(f) for f in sorted(needs.frames)]
     Q = robot.to_q(X)
     target.log_prob_and_grad(X)                     # warm-up
-    t_target = best(lambda: target.log_prob_and_grad(X), repeats) / n
-    t_bare = best(lambda: bare_loop(robot, Q, fids, needs.com), repeats) / n
+    t_target, t_bare = np.inf, np.inf
+    for _ in range(repeats):                        # interleaved, so that both see the same machine load
+        t_target = min(t_target, best(lambda: target.log_prob_and_grad(X), 1) / n)
+        t_bare = min(t_bare, best(lambda: bare_loop(robot, Q, fids, needs.com), 1) / n)
     return {"problem": name, "n": n, "nv": robot.nv, "frames": len(fids), "com": needs.com,
             "target_us": t_target * 1e6, "bare_us": t_bare * 1e6, "ratio": t_target / t_bare}
 
@@ -69,7 +71,7 @@ def measure(name, n, repeats, seed=0):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1000)
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--problems", nargs="+", default=["talos34", "panda7"])
     ap.add_argument("--json", help="also write the figures to this JSON file")
     args = ap.parse_args(argv)

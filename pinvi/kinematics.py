@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from pinvi.errors import NonFiniteError
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -132,8 +131,6 @@ class Kinematics:
                 pin.computeJointKinematicHessians(m, data)
                 for h, fid in hh:
                     hv[n, h] = fix_hessian_layout(pin.getFrameKinematicHessian(m, data, fid, LWA))
-        if not np.all(np.isfinite(self._jv)) or (com is not None and not np.all(np.isfinite(jcom))):
-            raise NonFiniteError("Pinocchio returned non-finite kinematics (check the configurations)")
 
     def _i(self, frame):
         try:

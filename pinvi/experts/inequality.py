@@ -15,11 +15,25 @@ from pinvi.experts.base import Expert, Param, per_sample_shape, positive
 _SQRT_2_OVER_PI = float(np.sqrt(2.0 / np.pi))
 
 
+# Beyond z = 8.5, 1 − Φ(z) < 1e-17 and φ(z) < 1e-15: log Φ(z) = 0 and φ/Φ = 0 to double precision
+# (deep inside a constraint, the usual case for joint limits), so the special functions are skipped there.
+_DEEP_INSIDE = 8.5
+
+
+def _log_ndtr_and_ratio(z):
+    # erfcx(x) ≈ 2 exp(x²) overflows below x ≈ −26.6, where φ/Φ < 1e-293 anyway: clip there.
+    return log_ndtr(z), _SQRT_2_OVER_PI / erfcx(np.maximum(-z / np.sqrt(2.0), -26.0))
+
+
 def log_ndtr_and_ratio(z):
     """(log Φ(z), φ(z)/Φ(z)), both finite for every finite z."""
     z = np.asarray(z, dtype=float)
-    # erfcx(x) ≈ 2 exp(x²) overflows below x ≈ −26.6, where φ/Φ < 1e-293 anyway: clip there.
-    return log_ndtr(z), _SQRT_2_OVER_PI / erfcx(np.maximum(-z / np.sqrt(2.0), -26.0))
+    near = z < _DEEP_INSIDE
+    if near.all():
+        return _log_ndtr_and_ratio(z)
+    lp, ratio = np.zeros_like(z), np.zeros_like(z)
+    lp[near], ratio[near] = _log_ndtr_and_ratio(z[near])
+    return lp, ratio
 
 
 def _std_shape(std, d):

@@ -10,7 +10,12 @@ from pinvi.kinematics import Kinematics, Needs
 
 
 class Transformation:
-    """Base class. Subclasses set `dim` and implement `needs(robot)` and `evaluate(kin)`."""
+    """Base class. Subclasses set `dim`, implement `needs(robot)`, `value(kin)` and `jacobian_v(kin)`
+    (the Jacobian with respect to the tangent v at q), and may implement a cheaper `vjp_v(kin, w)`.
+
+    The chart Jacobian is dT/dx = (dT/dv)(dq/dx): `evaluate` composes it; `vjp` pulls a cotangent back to v
+    and composes the resulting vector only, which is what a target's gradient needs.
+    """
 
     dim: int
     name = "transformation"
@@ -19,18 +24,27 @@ class Transformation:
         """What the kinematics cache must compute; also validates names against the robot."""
         return Needs()
 
-    def evaluate(self, kin, jacobian=True):
-        """Value (N, dim) and Jacobian with respect to x (N, dim, nv).
-
-        With jacobian=False a transformation that has a cheaper `vjp` may return (value, None).
-        """
+    def value(self, kin):
+        """T at the batch: (N, dim)."""
         raise NotImplementedError
+
+    def jacobian_v(self, kin):
+        """dT/dv at the batch: (N, dim, nv)."""
+        raise NotImplementedError
+
+    def vjp_v(self, kin, cotangent):
+        """cotangentᵀ dT/dv: (N, nv)."""
+        return np.einsum("nd,ndk->nk", cotangent, self.jacobian_v(kin))
+
+    def evaluate(self, kin, jacobian=True):
+        """Value (N, dim) and Jacobian with respect to x (N, dim, nv), or (value, None)."""
+        return self.value(kin), (kin.tangent.apply(self.jacobian_v(kin)) if jacobian else None)
 
     def vjp(self, kin, cotangent, jacobian=None):
         """cotangentᵀ · dT/dx: (N, nv), for a cotangent (N, dim) (e.g. ∂ log p/∂u); uses `jacobian` if given."""
-        if jacobian is None:
-            jacobian = self.evaluate(kin)[1]
-        return np.einsum("nd,ndk->nk", cotangent, jacobian)
+        if jacobian is not None:
+            return np.einsum("nd,ndk->nk", cotangent, jacobian)
+        return kin.tangent.apply(self.vjp_v(kin, cotangent))
 
     def __call__(self, robot, X):
         """Evaluate on a batch X (N, nv) of a robot (builds its own Kinematics: for tests and scripts)."""

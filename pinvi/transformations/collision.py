@@ -14,8 +14,17 @@ Outputs (with d_k the signed distance of pair k: negative when the shapes penetr
 mostly not computed at all (a bounding-sphere test proves d ≥ margin). Use a margin (e.g. 0.05) for
 self-collision: Talos has 883 self pairs.
 
-Robot meshes are replaced by their convex hulls (coal.Convex, built once per robot and cached), so that
-distances are signed (EPA on penetration) and fast; they are ≤ the mesh distances.
+Robot geometry is prepared once per robot and cached (`robot_geometry`):
+- meshes → convex hulls (coal.Convex): signed distances (EPA on penetration) and fast; ≤ the mesh distances;
+- a cylinder capped by two spheres of its radius (all of panda_collision.urdf) → one exact coal.Capsule;
+- other cylinders → circumscribed 32-sided prisms (option `cylinders="exact"` keeps them): with coal 3.0,
+  GJK/EPA on cylinders gives witness normals off by ~1e-5 near contact and, when penetrating, depths wrong
+  by > 2 mm for a few % of pairs.
+Obstacles are placed on the universe (joint 0); a Mesh obstacle is its convex hull.
+
+coal settings: GJK tolerance 1e-12 and EPA tolerance 1e-10 (so that gradients match finite differences of
+curved shapes), and no warm start (`gjk_initial_guess=DefaultGuess`): with coal's default warm start from
+the previous call, results depended on the order of the configurations in a batch.
 
 Gradient (witness points p_1 on body 1, p_2 on body 2, unit normal n from 1 to 2):
     dd/dv = nᵀ (J_p2 − J_p1),   J_pi = LOCAL_WORLD_ALIGNED Jacobian of the point p_i fixed on body i.

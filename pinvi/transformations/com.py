@@ -3,8 +3,6 @@
 T(x) = c(x) − (1/F) Σ_f p_f(x), with Jacobian J_com − (1/F) Σ_f J_lin,f; rows select e.g. (x, y).
 """
 
-import numpy as np
-
 from pinvi.kinematics import Needs
 from pinvi.transformations.base import Transformation, select_rows
 
@@ -21,10 +19,14 @@ class CenterOfMass(Transformation):
             robot.frame_id(f)
         return Needs(frames=set(self.relative_to), com=True)
 
-    def evaluate(self, kin, jacobian=True):
-        c, J = kin.com(), kin.com_jacobian()
+    def value(self, kin):
+        c = kin.com()
         if self.relative_to:
-            F = len(self.relative_to)
-            c = c - sum(kin.position(f) for f in self.relative_to) / F
-            J = J - sum(kin.frame_jacobian(f)[:, :3] for f in self.relative_to) / F
-        return c[:, self.rows], J[:, self.rows]
+            c = c - sum(kin.position(f) for f in self.relative_to) / len(self.relative_to)
+        return c[:, self.rows]
+
+    def jacobian_v(self, kin):
+        J = kin.com_jacobian_v()
+        if self.relative_to:
+            J = J - sum(kin.frame_jacobian_v(f)[:, :3] for f in self.relative_to) / len(self.relative_to)
+        return J[:, self.rows]

@@ -36,14 +36,20 @@ class PointDistances(Transformation):
             robot.frame_id(f)
         return Needs(frames={f for f, _ in self.points})
 
-    def evaluate(self, kin, jacobian=True):
-        vals, jacs = [], []
+    def _parts(self, kin):
+        out = []
         for f, off in self.points:
             p, Jp = point_on_frame(kin, f, off)
             diff = p[:, None, :] - self.centers[None]                  # (N, M, 3)
             dist = np.linalg.norm(diff, axis=-1)
             if np.any(dist < 1e-12):
                 raise ValueError(f"a robot point on {f!r} coincides with an object centre: distance not differentiable")
-            vals.append(dist - self.radii)
-            jacs.append(np.einsum("nmi,nik->nmk", diff / dist[..., None], Jp))
-        return np.concatenate(vals, axis=1), np.concatenate(jacs, axis=1)
+            out.append((dist, diff, Jp))
+        return out
+
+    def value(self, kin):
+        return np.concatenate([dist - self.radii for dist, _, _ in self._parts(kin)], axis=1)
+
+    def jacobian_v(self, kin):
+        return np.concatenate([np.einsum("nmi,nik->nmk", diff / dist[..., None], Jp)
+                               for dist, diff, Jp in self._parts(kin)], axis=1)

@@ -1,11 +1,12 @@
 """Frame transformations: position of a point on a frame, rotation matrix, relative position of two frames.
 
-With J = [J_lin; J_ang] the LOCAL_WORLD_ALIGNED Jacobian of frame f with respect to x:
-- point p = p_f + R_f o (o a fixed offset in the frame):  dp/dx = J_lin − [R_f o]× J_ang;
-- rotation R_f (its 9 entries, row-major):                 dR/dx_k = [J_ang[:, k]]× R_f
+With J = [J_lin; J_ang] the LOCAL_WORLD_ALIGNED Jacobian of frame f (with respect to v; the chart
+Jacobian follows by dq/dx):
+- point p = p_f + R_f o (o a fixed offset in the frame):  dp/dv = J_lin − [R_f o]× J_ang;
+- rotation R_f (its 9 entries, row-major):                 dR/dv_k = [J_ang[:, k]]× R_f
   (so the pull-back of a cotangent W is J_angᵀ Σ_c R[:, c] × W[:, c]);
-- relative position d = p_a − p_b (world axes):            dd/dx = J_a − J_b;
-  expressed in frame b, r = R_bᵀ d:                        dr/dx = R_bᵀ (J_a − J_b + [d]× J_ang,b).
+- relative position d = p_a − p_b (world axes):            dd/dv = J_a − J_b;
+  expressed in frame b, r = R_bᵀ d:                        dr/dv = R_bᵀ (J_a − J_b + [d]× J_ang,b).
 """
 
 import numpy as np
@@ -16,12 +17,17 @@ from pinvi.transformations.base import Transformation, select_rows
 
 
 def point_on_frame(kin, frame, offset):
-    """World position (N, 3) and Jacobian (N, 3, nv) of a point fixed at `offset` in `frame`."""
-    p, J = kin.position(frame), kin.frame_jacobian(frame)
+    """World position (N, 3) and Jacobian with respect to v (N, 3, nv) of a point at `offset` in `frame`."""
+    p, J = kin.position(frame), kin.frame_jacobian_v(frame)
     if offset is None:
         return p, J[:, :3]
     r = kin.rotation(frame) @ offset
-    return p + r, J[:, :3] - np.einsum("nij,njk->nik", skew(r), J[:, 3:])
+    return p + r, J[:, :3] - skew(r) @ J[:, 3:]
+
+
+def point_position(kin, frame, offset):
+    p = kin.position(frame)
+    return p if offset is None else p + kin.rotation(frame) @ offset
 
 
 class FramePosition(Transformation):
@@ -38,9 +44,11 @@ class FramePosition(Transformation):
         robot.frame_id(self.frame)
         return Needs(frames={self.frame})
 
-    def evaluate(self, kin, jacobian=True):
-        p, J = point_on_frame(kin, self.frame, self.offset)
-        return p[:, self.rows], J[:, self.rows]
+    def value(self, kin):
+        return point_position(kin, self.frame, self.offset)[:, self.rows]
+
+    def jacobian_v(self, kin):
+        return point_on_frame(kin, self.frame, self.offset)[1][:, self.rows]
 
 
 class FrameRotation(Transformation):
@@ -56,24 +64,23 @@ class FrameRotation(Transformation):
         robot.frame_id(self.frame)
         return Needs(frames={self.frame})
 
-    def evaluate(self, kin, jacobian=True):
+    def value(self, kin):
+        return kin.rotation(self.frame).reshape(-1, 9)
+
+    def jacobian_v(self, kin):
         R = kin.rotation(self.frame)
-        if not jacobian:
-            return R.reshape(-1, 9), None
-        W = kin.frame_jacobian(self.frame)[:, 3:, None, :]          # (N, 3, 1, nv): ω_k per axis
+        W = kin.frame_jacobian_v(self.frame)[:, 3:, None, :]        # (N, 3, 1, nv): ω_k per axis
         Rc = R[:, :, :, None]                                       # (N, 3, 3, 1): row i, column c
         dR = np.stack([W[:, 1] * Rc[:, 2] - W[:, 2] * Rc[:, 1],     # (ω_k × R[:, c])_i
                        W[:, 2] * Rc[:, 0] - W[:, 0] * Rc[:, 2],
                        W[:, 0] * Rc[:, 1] - W[:, 1] * Rc[:, 0]], axis=1)
-        return R.reshape(-1, 9), dR.reshape(R.shape[0], 9, -1)
+        return dR.reshape(R.shape[0], 9, -1)
 
-    def vjp(self, kin, cotangent, jacobian=None):
-        """Σ_ic w_ic (ω_k × R_c)_i = ω_k · Σ_c R_c × w_c: a 3-vector per sample against the angular rows."""
-        if jacobian is not None:
-            return super().vjp(kin, cotangent, jacobian)
+    def vjp_v(self, kin, cotangent):
+        """Σ_ic w_ic (ω_k × R_c)_i = ω_k · Σ_c R_c × w_c: one 3-vector per sample against the angular rows."""
         R = kin.rotation(self.frame)
-        a = np.cross(R, cotangent.reshape(-1, 3, 3), axis=1).sum(axis=2)    # Σ_c R[:, c] × w[:, c]
-        return np.einsum("ni,nik->nk", a, kin.frame_jacobian(self.frame)[:, 3:])
+        a = np.cross(R, cotangent.reshape(-1, 3, 3), axis=1).sum(axis=2)
+        return np.einsum("ni,nik->nk", a, kin.frame_jacobian_v(self.frame)[:, 3:])
 
 
 class RelativePosition(Transformation):
@@ -92,13 +99,17 @@ class RelativePosition(Transformation):
         robot.frame_id(self.frame_b)
         return Needs(frames={self.frame_a, self.frame_b})
 
-    def evaluate(self, kin, jacobian=True):
+    def value(self, kin):
+        d = kin.position(self.frame_a) - kin.position(self.frame_b)
+        if self.expressed_in == "b":
+            d = np.einsum("nji,nj->ni", kin.rotation(self.frame_b), d)
+        return d[:, self.rows]
+
+    def jacobian_v(self, kin):
         a, b = self.frame_a, self.frame_b
-        Ja, Jb = kin.frame_jacobian(a), kin.frame_jacobian(b)
-        d = kin.position(a) - kin.position(b)
+        Ja, Jb = kin.frame_jacobian_v(a), kin.frame_jacobian_v(b)
         J = Ja[:, :3] - Jb[:, :3]
         if self.expressed_in == "b":
-            Rt = np.swapaxes(kin.rotation(b), 1, 2)
-            J = Rt @ (J + skew(d) @ Jb[:, 3:])
-            d = np.einsum("nij,nj->ni", Rt, d)
-        return d[:, self.rows], J[:, self.rows]
+            d = kin.position(a) - kin.position(b)
+            J = np.swapaxes(kin.rotation(b), 1, 2) @ (J + skew(d) @ Jb[:, 3:])
+        return J[:, self.rows]

@@ -37,8 +37,11 @@ class JointCoordinates(Transformation):
         return kin.chart_coordinates(idx)
 
     def vjp(self, kin, cotangent, jacobian=None):
-        if jacobian is not None or kin.X is None:
-            return super().vjp(kin, cotangent, jacobian)
-        g = np.zeros((kin.N, kin.robot.nv))
-        g[:, self.indices(kin.robot)] = cotangent
-        return g
+        """Chart coordinates are native: a scatter at x itself, the chart-coordinate Jacobian otherwise."""
+        if jacobian is None and kin.X is not None:
+            g = np.zeros((kin.N, kin.robot.nv))
+            g[:, self.indices(kin.robot)] = cotangent
+            return g
+        if jacobian is None:
+            jacobian = kin.chart_coordinates(self.indices(kin.robot))[1]
+        return np.einsum("nd,ndk->nk", cotangent, jacobian)

@@ -21,6 +21,19 @@ class Stack(Transformation):
         self.dim = sum(t.dim for t in self.parts)
         return needs
 
+    def value(self, kin):
+        return np.concatenate([t.value(kin) for t in self.parts], axis=1)
+
+    def jacobian_v(self, kin):
+        return np.concatenate([t.jacobian_v(kin) for t in self.parts], axis=1)
+
     def evaluate(self, kin, jacobian=True):
-        out = [t.evaluate(kin) for t in self.parts]
-        return np.concatenate([v for v, _ in out], axis=1), np.concatenate([j for _, j in out], axis=1)
+        out = [t.evaluate(kin, jacobian) for t in self.parts]
+        J = np.concatenate([j for _, j in out], axis=1) if jacobian else None
+        return np.concatenate([v for v, _ in out], axis=1), J
+
+    def vjp(self, kin, cotangent, jacobian=None):
+        if jacobian is not None:
+            return super().vjp(kin, cotangent, jacobian)
+        splits = np.cumsum([t.dim for t in self.parts])[:-1]
+        return sum(t.vjp(kin, w) for t, w in zip(self.parts, np.split(cotangent, splits, axis=1)))

@@ -506,3 +506,14 @@ def test_unigauss_bad_input():
     ug.expert.mean = np.zeros((4, 2))
     with pytest.raises(ValueError, match="U has 3 rows"):
         ug.log_prob(np.zeros((3, 2)))
+
+
+def test_log_ndtr_shortcut_deep_inside_is_exact_to_double_precision():
+    from scipy.special import log_ndtr
+    from pinvi.experts import log_ndtr_and_ratio
+    z = np.linspace(-30.0, 60.0, 2001)
+    lp, ratio = log_ndtr_and_ratio(z)
+    np.testing.assert_allclose(lp, log_ndtr(z), rtol=1e-12, atol=1e-16)
+    phi = np.exp(-0.5 * z**2) / np.sqrt(2 * np.pi)
+    inside = z > 0
+    np.testing.assert_allclose(ratio[inside], phi[inside] / np.exp(log_ndtr(z[inside])), rtol=1e-12, atol=1e-15)

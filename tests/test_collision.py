@@ -76,7 +76,9 @@ def test_panda_gradients_match_central_differences(panda, kind):
     T_pairs = CollisionDistance(r, [obs], mode="pairs")
     rng = np.random.default_rng(["sphere", "box", "capsule"].index(kind))
     checked, negative = 0, 0
-    while checked < 4:
+    for _attempt in range(30):
+        if checked == 4:
+            break
         x = rng.uniform(r.lower, r.upper) * 0.8
         vp, _ = check_gradient(T_pairs, r, x, what=f"panda {kind} pairs")
         negative += int(np.any(vp < 0))
@@ -85,6 +87,7 @@ def test_panda_gradients_match_central_differences(panda, kind):
         vm, _ = check_gradient(T_min, r, x, what=f"panda {kind} min")
         assert vm[0] == pytest.approx(vp.min(), abs=1e-12)
         checked += 1
+    assert checked == 4, "the closest pair switched inside the stencil at too many configurations"
     assert negative > 0 or kind == "sphere"          # the box and capsule cases include penetration
 
 
@@ -117,7 +120,9 @@ def test_talos_obstacle_gradients_in_the_chart(talos):
     T_pairs = CollisionDistance(r, obs, mode="pairs")
     rng = np.random.default_rng(7)
     checked = 0
-    while checked < 3:
+    for _attempt in range(30):
+        if checked == 3:
+            break
         x = rng.normal(0.0, 0.2, r.nv)
         _, Jp = check_gradient(T_pairs, r, x, what="talos obstacles pairs")
         assert np.abs(Jp[:, :6]).max() > 0.1           # the free-flyer moves the robot, not the obstacles
@@ -125,6 +130,7 @@ def test_talos_obstacle_gradients_in_the_chart(talos):
             continue
         check_gradient(T_min, r, x, what="talos obstacles min")
         checked += 1
+    assert checked == 3
 
 
 def test_talos_self_collision_gradients_within_margin(talos):
@@ -134,7 +140,9 @@ def test_talos_self_collision_gradients_within_margin(talos):
     T_min = CollisionDistance(r, self_collision=True, margin=margin, mode="min")
     rng = np.random.default_rng(11)
     checked = 0
-    while checked < 2:
+    for _attempt in range(30):
+        if checked == 2:
+            break
         x = rng.normal(0.0, 0.2, r.nv)
         v, J = check_gradient(T_pairs, r, x, what="talos self pairs")
         inside = v < margin
@@ -146,6 +154,7 @@ def test_talos_self_collision_gradients_within_margin(talos):
         vm, _ = check_gradient(T_min, r, x, what="talos self min")
         assert vm[0] == pytest.approx(v.min(), abs=1e-12)
         checked += 1
+    assert checked == 2
 
 
 def test_gradient_equals_the_point_jacobian_formula(talos):
@@ -248,6 +257,23 @@ def test_margin_clips_values_and_zeroes_gradients(panda):
     np.testing.assert_allclose(vmin[:, 0], np.minimum(v.min(axis=1), 0.1))
 
 
+def test_pruned_min_equals_the_min_over_all_pairs(talos):
+    # many pairs: mode "min" visits pairs by bounding-sphere lower bound and stops early
+    r = talos
+    X = np.random.default_rng(9).normal(0.0, 0.2, (20, r.nv))
+    obs = [Sphere([0.3, 0.4, 0.85], 0.08), Box([0.35, -0.45, 0.8], [0.1, 0.2, 0.3]),
+           Capsule([0.25, 0.0, 0.35], 0.05, 0.5, rotation=ROT_X90)]
+    for kw in (dict(obstacles=obs), dict(self_collision=True), dict(self_collision=True, margin=0.02)):
+        T_min = CollisionDistance(r, **kw)
+        T_all = CollisionDistance(r, mode="pairs", **kw)
+        assert T_min._prune and T_min.n_pairs > 150
+        v_min, J_min = T_min(r, X)
+        v_all, J_all = T_all(r, X)
+        np.testing.assert_array_equal(v_min[:, 0], v_all.min(axis=1))
+        k = np.argmin(v_all, axis=1)
+        np.testing.assert_allclose(J_min[:, 0], J_all[np.arange(len(X)), k], atol=1e-12)
+
+
 def test_moving_an_obstacle_equals_rebuilding(panda):
     r = panda
     X = np.random.default_rng(6).uniform(r.lower, r.upper, (4, r.nv)) * 0.8
@@ -286,6 +312,21 @@ def test_shared_kinematics_with_other_terms(talos):
         v1, J1 = t(r, X)
         np.testing.assert_allclose(v, v1)
         np.testing.assert_allclose(J, J1)
+    v2, J2 = T.evaluate(kin)                          # a second evaluate does not compose the chart twice
+    np.testing.assert_allclose(J2, T(r, X)[1])
+
+
+def test_sparse_chart_composition_equals_dense(talos):
+    # few rows with a gradient (margin): the chart is applied to those rows only
+    r = talos
+    obs = [Sphere([0.30, 0.40, 0.85], 0.08), Box([0.35, -0.45, 0.8], [0.1, 0.2, 0.3])]
+    X = np.random.default_rng(12).normal(0.0, 0.2, (6, r.nv))
+    v, J = CollisionDistance(r, obs, mode="pairs")(r, X)
+    vm, Jm = CollisionDistance(r, obs, mode="pairs", margin=0.12)(r, X)
+    inside = v < 0.12
+    assert 0 < inside.mean() < 0.25
+    np.testing.assert_allclose(Jm[inside], J[inside], atol=1e-12)
+    assert np.abs(J[inside][:, :6]).max() > 0.1 and np.all(Jm[~inside] == 0)
 
 
 # ------------------------------------------------------------------------------------- pairs

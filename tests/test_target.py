@@ -12,7 +12,7 @@ from pinvi.transformations.frames import FramePosition
 from pinvi.transformations.joints import JointCoordinates
 
 
-@pytest.mark.parametrize("name", ["line2d", "planar4", "panda7", "talos34", "bimanual5", "ik_projection", "hierarchy"])
+@pytest.mark.parametrize("name", ["line2d", "planar4", "panda7", "talos34", "bimanual5", "ik_projection", "hierarchy", "obstacles"])
 def test_target_gradient_matches_central_differences(name):
     p = make_problem(name)
     rng = np.random.default_rng(7)

@@ -538,7 +538,7 @@ class CollisionDistance(Transformation):
                 req.enable_cached_gjk_guess = False
                 req.gjk_initial_guess = coal.GJKInitialGuess.DefaultGuess
         return {"values": np.full((N, self.dim), self.margin), "grad": np.zeros((N, self.dim, nv)),
-                "gdata": gd, "model": kin.robot.model, "hits": [], "chart_applied": False}
+                "gdata": gd, "model": kin.robot.model}
 
     def _lower_bounds(self, data):
         """Bounding-sphere lower bounds of every pair's distance (P,)."""
@@ -634,27 +634,16 @@ class CollisionDistance(Transformation):
         F[:, :, 3:] = (w[:, 1:, :, None] * w[:, None, 0, None, :]).reshape(K, 2, 9)
         G = F @ (_C @ data.J)                                           # (K, 2, nv): nᵀ J_p1, nᵀ J_p2
         state["grad"][n, rows] = G[:, 1] * self._mask2[ks] - G[:, 0] * self._mask1[ks]
-        state["hits"].append((n, rows))
 
     # ------------------------------------------------------------------------------------------ value
-    def evaluate(self, kin):
-        """Values (N, dim) and dT/dx = dT/dv · dq/dx (N, dim, nv).
+    def value(self, kin):
+        """Signed distances (N, dim) computed in the kinematics loop."""
+        return kin.extras[self]["values"]
 
-        The chart is applied once (later calls return the same arrays); when few rows have a gradient (the
-        others are zero, e.g. self pairs beyond the margin) only those rows are composed, in place."""
-        state = kin.extras[self]
-        grad = state["grad"]
-        if not state["chart_applied"] and state["hits"] and kin.tangent.kind != "identity":
-            n_hits = sum(len(rows) for _, rows in state["hits"])
-            t = kin.tangent
-            if n_hits > 0.25 * grad.shape[0] * grad.shape[1]:                       # dense: all at once
-                grad = state["grad"] = t.apply(grad)
-            else:
-                n_idx = np.concatenate([np.full(len(rows), n) for n, rows in state["hits"]])
-                r_idx = np.concatenate([np.asarray(rows, dtype=int) for _, rows in state["hits"]])
-                grad[n_idx, r_idx] = type(t)(t.kind, t.block[n_idx]).apply(grad[n_idx, r_idx])
-        state["chart_applied"] = True
-        return state["values"], grad
+    def jacobian_v(self, kin):
+        """dT/dv (N, dim, nv) from the witness points; the base class composes the chart (or, for a
+        gradient, pulls the cotangent back in v and composes only that vector)."""
+        return kin.extras[self]["grad"]
 
     def __repr__(self):
         return (f"CollisionDistance({self.name}, robot={self.robot.name!r}, obstacles={len(self.obstacles)}, "

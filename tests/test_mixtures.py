@@ -55,12 +55,13 @@ def test_from_covariances():
         GaussianMixture.from_covariances(m.means, -m.covariances)
 
 
-def test_gaussian_sample_moments_and_labels():
+@pytest.mark.parametrize("D", [3, 6])
+def test_gaussian_sample_moments_and_labels(D):
     rng = np.random.default_rng(1)
-    m = random_mixture("gaussian", rng, K=3, D=3)
+    m = random_mixture("gaussian", rng, K=3, D=D)
     n = 200_000
     X, lab = m.sample(n, rng, return_labels=True)
-    assert X.shape == (n, 3) and lab.shape == (n,)
+    assert X.shape == (n, D) and lab.shape == (n,)
     w, mu, cov = m.weights, m.means, m.covariances
     mean = w @ mu
     second = np.einsum("k,kab->ab", w, cov + mu[:, :, None] * mu[:, None, :])
@@ -145,6 +146,21 @@ def test_banana_histogram_matches_density():
     assert np.mean(z ** 2) < 1.5, np.mean(z ** 2)         # chi²/dof ≈ 1 if sampler and density agree
     assert abs(H.sum() / n - pbin.sum()) < 0.01
     assert 0.5 * np.abs(H / n - pbin).sum() < 0.02       # total variation on the histogram
+
+
+def test_banana_samples_are_the_reparameterised_map():
+    """sample() (per-sample gathered parameters) and reparameterize() (per component) agree."""
+    rng = np.random.default_rng(15)
+    for D in (3, 6):
+        m = random_mixture("banana", rng, K=3, D=D)
+        X, lab = m.sample(50, np.random.default_rng(0), return_labels=True)
+        r = np.random.default_rng(0)
+        r.choice(3, size=50, p=m.weights)
+        eta = r.standard_normal((50, D))
+        for k in range(3):
+            sel = lab == k
+            np.testing.assert_allclose(X[sel], m.reparameterize(np.broadcast_to(eta[sel], (3,) + eta[sel].shape))[k],
+                                       rtol=1e-12, atol=1e-12)
 
 
 def test_banana_change_of_variables():

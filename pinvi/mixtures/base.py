@@ -19,9 +19,18 @@ Parameters (`params`, a dict of unconstrained float arrays):
 - plus the family's own parameters (bananas: ``kappa`` (K, D−1), ``bend_axis`` (K, D)).
 
 `params` returns the live storage dict: an optimiser updates its arrays in place
-(``p = m.params; p["means"] -= lr * g["means"]``) or calls `set_params(new)`, which copies values into
-the same arrays. Every derived quantity (`weights`, `chol`, ...) is recomputed from `params` on access,
-so in-place updates take effect immediately.
+(``p = m.params; p["means"] -= lr * g["means"]``), or rebinds a key to a new array of the same shape,
+or calls `set_params(new)`, which copies values into the same arrays. Every derived quantity
+(`weights`, `chol`, ...) is recomputed from `params` on access, so updates take effect immediately.
+`pinvi.elbo.neg_elbo_and_grad` returns gradients with exactly the keys and shapes of `params`.
+
+Files (`save` / `load`): an .npz with family ("gaussian" | "banana"), weights (K,), means (K, D),
+chol (K, D, D) lower-triangular with Σ_k = chol_k chol_kᵀ; bananas add kappa (K, D−1) and
+bend_axis (K, D) (the raw Householder vectors u_k, not normalised); diagonal mixtures add
+covariance_type = "diag"; optional metadata problem (str), seed (int), q_ref (1-D array).
+
+Internally a batch of points is stored column-wise, (K, D, N), so that per-component vectors
+broadcast along the samples and the K triangular products are batched matrix products.
 """
 
 import numpy as np
@@ -80,7 +89,6 @@ class Mixture:
     """Base class of the mixture families (do not instantiate directly)."""
 
     family = None
-    _family_keys = ()        # names of the family's own entries of `params`
 
     # ------------------------------------------------------------------ construction
     def __init__(self, means, chol=None, weights=None, logits=None, covariance_type="full",
@@ -385,14 +393,19 @@ class Mixture:
         labels = rng.choice(K, size=n, p=self.weights)
         eta = rng.standard_normal((n, D))
         L = self.chol
+        if D <= 4:                  # y = L_k η: gathered factors for small D ...
+            Y = np.einsum("nab,nb->na", L[labels], eta)
+        else:                       # ... else grouped by component (a loop over the components present)
+            Y = np.empty((n, D))
+            order = np.argsort(labels, kind="stable")
+            counts = np.bincount(labels, minlength=K)
+            bounds = np.concatenate([[0], np.cumsum(counts)])
+            for k in np.flatnonzero(counts):
+                idx = order[bounds[k]:bounds[k + 1]]
+                Y[idx] = eta[idx] @ L[k].T
         comp = self._component_arrays()
-        X = np.empty((n, D))
-        size = max(1, _CHUNK_ELEMENTS // (D * D))
-        for i in range(0, n, size):
-            lab = labels[i:i + size]
-            Y = np.einsum("nab,nb->an", L[lab], eta[i:i + size])[None]
-            P = {k: v[lab].reshape(len(lab), int(np.prod(v.shape[1:]))).T[None] for k, v in comp.items()}
-            X[i:i + size] = self._warp(Y, P)[0][0].T
+        P = {k: v[labels].reshape(n, int(np.prod(v.shape[1:]))).T[None] for k, v in comp.items()}
+        X = self._warp(Y.T[None], P)[0][0].T
         return (X, labels) if return_labels else X
 
     # ------------------------------------------------------------------ files

@@ -244,7 +244,7 @@ def obstacles(obstacle=True):
     name = "obstacles" if obstacle else "obstacles-free"
     return Problem(name, r, Target(r, terms, name=name), p.lower, p.upper, checks,
                    "panda7 with a sphere (r 0.10) at (0.35, 0, 0.65)",
-                   {"center": OBSTACLE_CENTER, "radius": OBSTACLE_RADIUS})
+                   {"center": OBSTACLE_CENTER, "radius": OBSTACLE_RADIUS, **p.info})
 
 
 PROBLEMS = {"line2d": line2d, "planar4": planar4, "panda7": panda7, "talos34": talos34, "bimanual5": bimanual5,

@@ -1,0 +1,251 @@
+#!/usr/bin/env python3
+"""The paper's Table I on line2d: banana and Gaussian mixtures for K = 1, 5, 10, 15, 20, five seeds each.
+
+    python scripts/table1.py                       # the full study into results/table1
+    python scripts/table1.py --quick --out tmp     # a CI-sized subset (K = 1, 5; one seed; few steps)
+    python scripts/table1.py --components 20 --families banana --seeds 0 1 --steps 2000
+
+Each fit: make_problem("line2d"), an initial mixture (`pinvi.initialise.initial_mixture`, by default
+`method="em"`: EM on p̃ at 2¹⁶ Sobol points of the box, whose evaluations are counted), `pinvi.fit.fit`,
+then the metrics of /work/shared/benchmarks.md (line2d): BC, OVL, D½ = −2 log BC and the paper-style
+2(1 − BC) on the 512 × 512 grid of cell midpoints of [−π, π]², and the −ELBO with its standard error from
+10 000 fresh samples (`pinvi.metrics.neg_elbo`). Seconds are initialisation + fit (not the metrics).
+
+Output folder: fits.csv (one row per fit), table.md (medians over seeds beside the paper's figures),
+figure.png (p̃ with iso-lines and q for banana and Gaussian mixtures at the same K), models/*.npz.
+Progress lines go to stderr. The same arguments give the same numbers (seeds fix all randomness).
+"""
+
+import argparse
+import csv
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+# one BLAS thread: the arrays are small (2-D, K ≤ 20) and extra threads only fight over a shared machine
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+
+# the paper's Table I: K -> family -> (BC, OVL, D)
+PAPER = {
+    1: {"banana": (0.452, 0.211, 1.096), "gaussian": (0.313, 0.110, 1.374)},
+    5: {"banana": (0.793, 0.561, 0.414), "gaussian": (0.680, 0.439, 0.640)},
+    10: {"banana": (0.963, 0.826, 0.073), "gaussian": (0.927, 0.738, 0.146)},
+    15: {"banana": (0.977, 0.854, 0.046), "gaussian": (0.948, 0.783, 0.104)},
+    20: {"banana": (0.995, 0.936, 0.009), "gaussian": (0.989, 0.895, 0.022)},
+}
+FAMILIES = ("banana", "gaussian")
+COLUMNS = ("family", "components", "seed", "init", "steps", "samples_per_component", "evaluations",
+           "init_evaluations", "init_seconds", "fit_seconds", "seconds", "bc", "ovl", "d_half", "paper_d",
+           "neg_elbo", "neg_elbo_stderr", "entropy", "init_bc", "init_ovl", "stopped")
+
+FULL = dict(seeds=[0, 1, 2, 3, 4], components=[1, 5, 10, 15, 20], steps=500, samples=100)
+QUICK = dict(seeds=[0], components=[1, 5], steps=150, samples=50)
+
+
+def parser():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="results/table1", help="output folder (default: results/table1)")
+    ap.add_argument("--quick", action="store_true", help="CI subset: K = 1, 5, seed 0, 150 steps, S = 50")
+    ap.add_argument("--seeds", type=int, nargs="+", help="seeds (default 0 1 2 3 4)")
+    ap.add_argument("--components", "-K", type=int, nargs="+", help="K values (default 1 5 10 15 20)")
+    ap.add_argument("--families", nargs="+", choices=FAMILIES, default=list(FAMILIES))
+    ap.add_argument("--steps", type=int, help="optimiser steps per fit (default 500; quick 150)")
+    ap.add_argument("--samples", type=int, help="samples per component and step (default 100; quick 50)")
+    ap.add_argument("--init", choices=["em", "box"], default="em",
+                    help="initial mixture: EM on p̃ at Sobol points (default) or Sobol means with scale·I")
+    ap.add_argument("--n-points", type=int, default=2 ** 16, help="Sobol points for --init em (default 2^16)")
+    ap.add_argument("--lr-final", type=float, default=0.1, help="final step-size factor of the cosine decay")
+    ap.add_argument("--figure-components", type=int, nargs="+", default=[5, 20],
+                    help="K values shown in the figure (those that were fitted; default 5 20)")
+    ap.add_argument("--verbose", action="store_true", help="also the fit loop's own progress lines")
+    return ap
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run_one(problem, grid_log_p, grid_X, family, K, seed, args):
+    """One fit and its metrics: (row dict, fitted mixture)."""
+    from pinvi import metrics
+    from pinvi.fit import fit
+    from pinvi.initialise import initial_mixture
+
+    t0 = time.perf_counter()
+    mixture, init_evals = initial_mixture(problem, K, family, seed=seed, method=args.init, n_points=args.n_points)
+    init_seconds = time.perf_counter() - t0
+    g0 = metrics.grid_metrics(grid_log_p, mixture.log_prob(grid_X))
+    result = fit(problem.target, mixture, steps=args.steps, samples=args.samples, seed=seed,
+                 lr_final=args.lr_final, evaluations_offset=init_evals, progress=args.verbose)
+    seconds = init_seconds + result.seconds
+    g = metrics.grid_metrics(grid_log_p, mixture.log_prob(grid_X))
+    ne = metrics.neg_elbo(mixture, problem.target, n=10000, rng=np.random.default_rng(seed + 1))
+    row = {"family": family, "components": K, "seed": seed, "init": args.init, "steps": result.steps,
+           "samples_per_component": args.samples, "evaluations": result.evaluations,
+           "init_evaluations": init_evals, "init_seconds": init_seconds, "fit_seconds": result.seconds,
+           "seconds": seconds, "bc": g["bc"], "ovl": g["ovl"], "d_half": g["d_half"], "paper_d": g["paper_d"],
+           "neg_elbo": ne.value, "neg_elbo_stderr": ne.stderr, "entropy": ne.entropy,
+           "init_bc": g0["bc"], "init_ovl": g0["ovl"], "stopped": result.stopped or ""}
+    return row, mixture
+
+
+def summarise(rows):
+    """{(family, K): dict of medians (bc, ovl, d_half, paper_d, seconds) and max seconds, n seeds}."""
+    cells = {}
+    for r in rows:
+        cells.setdefault((r["family"], r["components"]), []).append(r)
+    out = {}
+    for key, rs in cells.items():
+        med = {k: statistics.median(float(r[k]) for r in rs)
+               for k in ("bc", "ovl", "d_half", "paper_d", "seconds", "neg_elbo", "evaluations")}
+        med["max_seconds"] = max(float(r["seconds"]) for r in rs)
+        med["n"] = len(rs)
+        K = key[1]
+        if K in PAPER:
+            pbc, povl, _ = PAPER[K][key[0]]
+            med["beats"] = med["bc"] > pbc and med["ovl"] > povl
+        else:
+            med["beats"] = None
+        out[key] = med
+    return out
+
+
+def markdown(rows, args, command):
+    cells = summarise(rows)
+    Ks = sorted({k for _, k in cells})
+    fams = [f for f in FAMILIES if any(f == fam for fam, _ in cells)]
+    seeds = sorted({int(r["seed"]) for r in rows})
+    lines = [
+        "# Table I (line2d): BC / OVL / D, ours (median over seeds) beside the paper",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Seeds {', '.join(map(str, seeds))}; init `{args.init}`, {args.steps} steps, {args.samples} samples per "
+        f"component and step, lr_final {args.lr_final}. Metrics on the 512 × 512 grid of cell midpoints of "
+        "[−π, π]² (benchmarks.md). D = 2(1 − BC) as the paper's column; D½ = −2 log BC is also given. "
+        "A cell beats the paper when its median BC and median OVL are both higher.",
+        "",
+        "| K | " + " | ".join(f"{f} (ours) | {f} (paper) | {f} beats | {f} D½" for f in fams) + " |",
+        "| --- | " + " | ".join("--- | --- | --- | ---" for _ in fams) + " |",
+    ]
+    for K in Ks:
+        parts = []
+        for f in fams:
+            c = cells.get((f, K))
+            if c is None:
+                parts.append(" | | | ")
+                continue
+            ours = f"{c['bc']:.4f} / {c['ovl']:.4f} / {c['paper_d']:.4f}"
+            paper = " / ".join(f"{v:.3f}" for v in PAPER[K][f]) if K in PAPER else "–"
+            beats = "–" if c["beats"] is None else ("yes" if c["beats"] else "**no**")
+            parts.append(f"{ours} | {paper} | {beats} | {c['d_half']:.4f}")
+        lines.append(f"| {K} | " + " | ".join(parts) + " |")
+    judged = [c["beats"] for c in cells.values() if c["beats"] is not None]
+    lines += ["", f"Cells beating the paper: {sum(judged)} of {len(judged)}"
+              + (" (all)." if judged and all(judged) else "."), "",
+              "Seconds per fit (initialisation + fit, median / max over seeds), −ELBO (median) and target "
+              "evaluations (median, initialisation included):", "",
+              "| K | " + " | ".join(f"{f} s (median / max) | {f} −ELBO | {f} evaluations" for f in fams) + " |",
+              "| --- | " + " | ".join("--- | --- | ---" for _ in fams) + " |"]
+    for K in Ks:
+        parts = []
+        for f in fams:
+            c = cells.get((f, K))
+            parts.append(" | | " if c is None else
+                         f"{c['seconds']:.1f} / {c['max_seconds']:.1f} | {c['neg_elbo']:.4f} | {c['evaluations']:.0f}")
+        lines.append(f"| {K} | " + " | ".join(parts) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(problem, models, Ks, path, seed):
+    """p̃ with iso-lines, and q banana / Gaussian for each K in Ks (one row per K)."""
+    from pinvi.figures import density_panel, plt, save
+
+    Ks = [K for K in Ks if any((f, K) in models for f in FAMILIES)]
+    if not Ks:
+        return False
+    rng = np.random.default_rng(seed)
+    fig, axes = plt.subplots(len(Ks), 3, figsize=(11, 3.6 * len(Ks)), squeeze=False)
+    for i, K in enumerate(Ks):
+        density_panel(axes[i, 0], problem.target.log_prob, problem.lower, problem.upper, "line2d: p̃")
+        for j, f in enumerate(FAMILIES, start=1):
+            q = models.get((f, K))
+            if q is None:
+                axes[i, j].axis("off")
+                continue
+            density_panel(axes[i, j], q.log_prob, problem.lower, problem.upper, f"q: {f}, K = {K}",
+                          samples=q.sample(300, rng))
+    for ax in axes.ravel():
+        ax.set_xlabel("θ1", fontsize=8)
+        ax.set_ylabel("θ2", fontsize=8)
+    save(fig, path)
+    return True
+
+
+def main(argv=None):
+    args = parser().parse_args(argv)
+    base = QUICK if args.quick else FULL
+    args.seeds = args.seeds if args.seeds is not None else base["seeds"]
+    args.components = args.components if args.components is not None else base["components"]
+    args.steps = args.steps if args.steps is not None else base["steps"]
+    args.samples = args.samples if args.samples is not None else base["samples"]
+    if any(K < 1 for K in args.components) or args.steps < 0 or args.samples < 1:
+        log("table1: error: components and samples must be >= 1, steps >= 0")
+        return 2
+    from pinvi import metrics
+    from pinvi.problems import make_problem
+
+    out = Path(args.out)
+    (out / "models").mkdir(parents=True, exist_ok=True)
+    command = " ".join(["python scripts/table1.py"] + list(sys.argv[1:] if argv is None else argv))
+    problem = make_problem("line2d")
+    grid_X, _ = metrics.grid_points(problem.lower, problem.upper, 512)
+    grid_log_p = problem.target.log_prob(grid_X)
+    rows, models = [], {}
+    n_fits = len(args.families) * len(args.components) * len(args.seeds)
+    t_all = time.perf_counter()
+    log(f"table1: {n_fits} fits (families {args.families}, K {args.components}, seeds {args.seeds}), "
+        f"init {args.init}, {args.steps} steps, S = {args.samples} -> {out}")
+    i = 0
+    csv_path = out / "fits.csv"
+    with open(csv_path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
+        writer.writeheader()
+        for K in args.components:
+            for family in args.families:
+                for seed in args.seeds:
+                    i += 1
+                    row, q = run_one(problem, grid_log_p, grid_X, family, K, seed, args)
+                    rows.append(row)
+                    writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+                    fh.flush()
+                    q.save(out / "models" / f"{family}_K{K}_seed{seed}.npz",
+                           metadata={"problem": "line2d", "seed": seed})
+                    if seed == args.seeds[0]:
+                        models[(family, K)] = q
+                    ref = PAPER.get(K, {}).get(family)
+                    paper = f"  (paper {ref[0]:.3f} / {ref[1]:.3f})" if ref else ""
+                    log(f"[{i:3d}/{n_fits}] {family:8s} K = {K:2d} seed {seed}: BC {row['bc']:.4f} OVL "
+                        f"{row['ovl']:.4f}{paper}  -ELBO {row['neg_elbo']:.4f} ± {row['neg_elbo_stderr']:.4f}  "
+                        f"{row['steps']} steps  {row['evaluations']} evals  {row['seconds']:.1f} s"
+                        + (f"  [{row['stopped']}]" if row["stopped"] else ""))
+    (out / "table.md").write_text(markdown(rows, args, command))
+    drew = figure(problem, models, args.figure_components or [max(args.components)], out / "figure.png",
+                  args.seeds[0])
+    if not drew:
+        drew = figure(problem, models, [max(args.components)], out / "figure.png", args.seeds[0])
+    cells = summarise(rows)
+    judged = [c["beats"] for c in cells.values() if c["beats"] is not None]
+    log(f"table1: done in {time.perf_counter() - t_all:.1f} s; {sum(judged)} of {len(judged)} cells beat the "
+        f"paper; wrote {csv_path}, {out / 'table.md'}" + (f", {out / 'figure.png'}" if drew else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

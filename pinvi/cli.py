@@ -1,6 +1,6 @@
 """The `pinvi` command: `pinvi fit [PROBLEM] ...` fits a mixture to a named problem and writes its results.
 
-    pinvi fit                                  # line2d, banana K = 20, into ./pinvi-out/line2d
+    pinvi fit                                  # line2d, banana K = 20, EM start, into ./pinvi-out/line2d
     pinvi fit planar4 --family gaussian --components 50 --seed 1 --steps 3000 --out results/p4
     pinvi problems                             # the problem names
 
@@ -19,12 +19,12 @@ import numpy as np
 
 # per-problem defaults for the main job (overridden by the command-line options)
 DEFAULTS = {
-    "line2d": dict(family="banana", components=20, steps=3000, samples=100),
+    "line2d": dict(family="banana", components=20, steps=500, samples=100, init="em"),
     "planar4": dict(family="gaussian", components=40, steps=3000, samples=40),
     "panda7": dict(family="gaussian", components=10, steps=1500, samples=40),
     "talos34": dict(family="gaussian", components=50, steps=300, samples=20),
     "bimanual5": dict(family="gaussian", components=10, steps=1500, samples=40),
-    "ik_projection": dict(family="gaussian", components=10, steps=1500, samples=40),
+    "ik_projection": dict(family="gaussian", components=10, steps=1000, samples=100, init="em"),
     "hierarchy": dict(family="gaussian", components=20, steps=300, samples=20),
     "obstacles": dict(family="gaussian", components=10, steps=800, samples=20),
 }
@@ -57,6 +57,8 @@ def parser():
     f.add_argument("--steps", type=_positive_int("--steps"))
     f.add_argument("--samples", type=_positive_int("--samples"), help="samples per component and step")
     f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--init", choices=["box", "em"], help="initial mixture: Sobol means in the box, or EM on p̃ "
+                   "at 2^16 Sobol points (low-dimensional problems; default for line2d and ik_projection)")
     f.add_argument("--out", help="output folder (default: pinvi-out/PROBLEM)")
     f.add_argument("--time-budget", type=float, help="stop the fit after this many seconds")
     f.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz if present")
@@ -95,16 +97,17 @@ def run_fit(args, out=None):
     folder = _writable(args.out or os.path.join("pinvi-out", args.problem))
     t0 = time.perf_counter()
     problem = make_problem(args.problem)
-    mixture, init_evals = initial_mixture(problem, K, family, seed=args.seed)
+    init = args.init or d.get("init", "box")
+    mixture, init_evals = initial_mixture(problem, K, family, seed=args.seed, method=init)
     if not args.quiet:
         print(f"pinvi fit {args.problem}: {family} K = {K}, {steps} steps, {samples} samples per component, "
-              f"seed {args.seed} -> {folder}", file=out)
+              f"{init} initialisation ({init_evals} evaluations), seed {args.seed} -> {folder}", file=out)
     result = fit(problem.target, mixture, steps=steps, samples=samples, seed=args.seed,
                  time_budget=args.time_budget, progress=not args.quiet, evaluations_offset=init_evals,
                  checkpoint=folder / "checkpoint.npz", resume=args.resume, out=out)
     fit_seconds = time.perf_counter() - t0
     rng = np.random.default_rng(args.seed + 1)
-    report = {"problem": args.problem, "family": family, "components": K, "seed": args.seed,
+    report = {"problem": args.problem, "family": family, "components": K, "seed": args.seed, "init": init,
               "steps": result.steps, "samples_per_component": samples, "evaluations": result.evaluations,
               "fit_seconds": fit_seconds, "stopped": result.stopped}
     if result.stopped is None or result.steps > 0:

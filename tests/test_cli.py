@@ -19,7 +19,7 @@ def test_fit_writes_model_metrics_history_and_figure(tmp_path, capsys):
     m = json.loads((out / "metrics.json").read_text())
     assert m["problem"] == "line2d" and m["components"] == 3 and m["steps"] == 40
     assert 0 < m["bc"] <= 1 and 0 < m["ovl"] <= 1 and np.isfinite(m["neg_elbo"])
-    assert m["evaluations"] == 40 * 3 * 10
+    assert m["evaluations"] == 40 * 3 * 10 + (2**16 if m["init"] == "em" else 0)
     q = load(out / "model.npz")
     assert q.n_components == 3 and q.metadata["problem"] == "line2d"
     hist = np.loadtxt(out / "history.csv", delimiter=",", skiprows=1)

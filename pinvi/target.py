@@ -116,31 +116,38 @@ class Target:
             raise ValueError(f"y has {Y.shape[0]} rows but x has {X.shape[0]}")
         self.bind(Y)
 
+    def _term_loop(self, X, grad, y):
+        """Yield (term, kin, u, log p_m(u), ∂ log p_m/∂u or None, dT/dx or None) for every term."""
+        self._bind(X, y)
+        kins = self._kinematics(X)
+        for at, (_, members) in self._groups.items():
+            kin = kins[at]
+            for t in members:
+                u, J = t.transformation.evaluate(kin, jacobian=grad and t.name in self._need_jacobian)
+                if grad:
+                    lp, du = t.expert.log_prob_and_grad(u)
+                else:
+                    lp, du = t.expert.log_prob(u), None
+                yield t, kin, u, lp, du, J
+
+    def _check(self, t, X, lp, g=None):
+        bad = ~np.isfinite(lp) if g is None else ~(np.isfinite(lp) & np.all(np.isfinite(g), axis=1))
+        if np.any(bad):
+            n = int(np.argmax(bad))
+            raise NonFiniteError(f"term {t.name!r} gave a non-finite log-density or gradient at "
+                                 f"sample {n} (x = {np.array2string(X[n], precision=4)})")
+
     def evaluate_terms(self, X, grad=True, y=None):
         """Per term: (u = T(x) (N, d), log p_m(u) (N,), ∂ log p_m/∂x (N, nv) or None, dT/dx or None).
 
         Values are unscaled by the temperature; dT/dx is kept only for terms whose Jacobian filters others.
         """
         X = check_batch("x", X, self.dim)
-        self._bind(X, y)
-        kins = self._kinematics(X)
         out = {}
-        for at, (_, members) in self._groups.items():
-            kin = kins[at]
-            for t in members:
-                T = t.transformation
-                u, J = T.evaluate(kin, jacobian=grad and t.name in self._need_jacobian)
-                if grad:
-                    lp, du = t.expert.log_prob_and_grad(u)
-                    g = T.vjp(kin, du, J)
-                else:
-                    lp, g = t.expert.log_prob(u), None
-                bad = ~np.isfinite(lp) if g is None else ~(np.isfinite(lp) & np.all(np.isfinite(g), axis=1))
-                if np.any(bad):
-                    n = int(np.argmax(bad))
-                    raise NonFiniteError(f"term {t.name!r} gave a non-finite log-density or gradient at "
-                                         f"sample {n} (x = {np.array2string(X[n], precision=4)})")
-                out[t.name] = (u, lp, g, J if grad else None)
+        for t, kin, u, lp, du, J in self._term_loop(X, grad, y):
+            g = t.transformation.vjp(kin, du, J) if grad else None
+            self._check(t, X, lp, g)
+            out[t.name] = (u, lp, g, J)
         return out
 
     def log_prob(self, X, y=None):
@@ -153,13 +160,23 @@ class Target:
     def log_prob_and_grad(self, X, filtered=True, y=None):
         """log p̃(x) (N,) and its gradient (N, nv); with priorities and filtered=True, the filtered one."""
         X = check_batch("x", X, self.dim)
-        terms = self.evaluate_terms(X, grad=True, y=y)
         self.evaluations += X.shape[0]
-        lp = sum(v[1] for v in terms.values())
-        if not filtered or self.exact_gradient:
-            g = sum(v[2] for v in terms.values())
-        else:
-            g = self._filtered_gradient(terms)
+        if filtered and not self.exact_gradient:
+            terms = self.evaluate_terms(X, grad=True, y=y)
+            lp = sum(v[1] for v in terms.values())
+            return lp / self._temperature, self._filtered_gradient(terms) / self._temperature
+        # the plain gradient: cotangents pulled back to v are summed per kinematics and composed once
+        lp, g, g_v = 0.0, 0.0, {}
+        for t, kin, u, lp_t, du, J in self._term_loop(X, True, y):
+            gt, space = t.transformation.pullback(kin, du, J)
+            self._check(t, X, lp_t, gt)
+            lp = lp + lp_t
+            if space == "v":
+                g_v[id(kin)] = (kin, g_v[id(kin)][1] + gt if id(kin) in g_v else gt)
+            else:
+                g = g + gt
+        for kin, gv in g_v.values():
+            g = g + kin.tangent.apply(gv)
         return lp / self._temperature, g / self._temperature
 
     def cost(self, X, y=None):

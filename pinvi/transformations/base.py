@@ -40,11 +40,17 @@ class Transformation:
         """Value (N, dim) and Jacobian with respect to x (N, dim, nv), or (value, None)."""
         return self.value(kin), (kin.tangent.apply(self.jacobian_v(kin)) if jacobian else None)
 
+    def pullback(self, kin, cotangent, jacobian=None):
+        """(g, space): cotangentᵀ dT/dv with space "v" (still to compose with dq/dx), or, when the chart
+        Jacobian is given, cotangentᵀ dT/dx with space "x". Lets a target compose a sum of terms once."""
+        if jacobian is not None:
+            return np.einsum("nd,ndk->nk", cotangent, jacobian), "x"
+        return self.vjp_v(kin, cotangent), "v"
+
     def vjp(self, kin, cotangent, jacobian=None):
         """cotangentᵀ · dT/dx: (N, nv), for a cotangent (N, dim) (e.g. ∂ log p/∂u); uses `jacobian` if given."""
-        if jacobian is not None:
-            return np.einsum("nd,ndk->nk", cotangent, jacobian)
-        return kin.tangent.apply(self.vjp_v(kin, cotangent))
+        g, space = self.pullback(kin, cotangent, jacobian)
+        return kin.tangent.apply(g) if space == "v" else g
 
     def __call__(self, robot, X):
         """Evaluate on a batch X (N, nv) of a robot (builds its own Kinematics: for tests and scripts)."""

@@ -36,12 +36,13 @@ class JointCoordinates(Transformation):
             return kin.X[:, idx], None                  # dx[idx]/dx is a selection: see vjp
         return kin.chart_coordinates(idx)
 
-    def vjp(self, kin, cotangent, jacobian=None):
-        """Chart coordinates are native: a scatter at x itself, the chart-coordinate Jacobian otherwise."""
+    def pullback(self, kin, cotangent, jacobian=None):
+        """Chart coordinates are native (space "x"): a scatter at x itself, the chart-coordinate Jacobian
+        otherwise."""
         if jacobian is None and kin.X is not None:
             g = np.zeros((kin.N, kin.robot.nv))
             g[:, self.indices(kin.robot)] = cotangent
-            return g
+            return g, "x"
         if jacobian is None:
             jacobian = kin.chart_coordinates(self.indices(kin.robot))[1]
-        return np.einsum("nd,ndk->nk", cotangent, jacobian)
+        return np.einsum("nd,ndk->nk", cotangent, jacobian), "x"

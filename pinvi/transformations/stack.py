@@ -32,8 +32,11 @@ class Stack(Transformation):
         J = np.concatenate([j for _, j in out], axis=1) if jacobian else None
         return np.concatenate([v for v, _ in out], axis=1), J
 
-    def vjp(self, kin, cotangent, jacobian=None):
+    def pullback(self, kin, cotangent, jacobian=None):
         if jacobian is not None:
-            return super().vjp(kin, cotangent, jacobian)
+            return super().pullback(kin, cotangent, jacobian)
         splits = np.cumsum([t.dim for t in self.parts])[:-1]
-        return sum(t.vjp(kin, w) for t, w in zip(self.parts, np.split(cotangent, splits, axis=1)))
+        parts = [t.pullback(kin, w) for t, w in zip(self.parts, np.split(cotangent, splits, axis=1))]
+        if all(space == "v" for _, space in parts):
+            return sum(g for g, _ in parts), "v"
+        return sum(kin.tangent.apply(g) if space == "v" else g for g, space in parts), "x"

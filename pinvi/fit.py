@@ -170,9 +170,10 @@ def fit(target, mixture, *, steps=1000, samples=20, lr=None, seed=0, uniform_fra
             decay = lr_final + (1 - lr_final) * 0.5 * (1 + np.cos(np.pi * step / max(steps, 1)))
             opt.step(mixture.params, grads, lr_scale=decay * settings.get("lr_scale", 1.0), frozen=frozen)
             mixture.check_params_finite()
-        except NonFiniteError as exc:
+        except (NonFiniteError, np.linalg.LinAlgError) as exc:
             mixture.set_params(good)
-            stopped = f"stopped at step {step}: {exc}; the parameters of step {step - 1} are kept"
+            where = "" if isinstance(exc, NonFiniteError) else "a mixture factor became singular: "
+            stopped = f"stopped at step {step}: {where}{exc}; the parameters of step {step - 1} are kept"
             print(f"pinvi fit: {stopped}", file=out)
             break
         evaluations += info["evaluations"]

@@ -113,7 +113,7 @@ class Kinematics:
         self._cache = {}
         self.extras = {h: h.start(self) for h in needs.hooks}
         hooks = [(h.visit, self.extras[h]) for h in needs.hooks]
-        data = m.createData()
+        data = robot.data
         ff = list(enumerate(fids))
         hh = [(h, fids[i]) for h, i in enumerate(hess)]
         poses, jv, hv, com, jcom = self._poses, self._jv, self._hv, self._com, self._jcom_v

@@ -98,6 +98,7 @@ class Robot:
         if self.q_ref.shape != (self.nq,):
             raise ValueError(f"q_ref must have shape ({self.nq},), got {self.q_ref.shape}")
         self.frames = [f.name for f in model.frames]
+        self._data = None
         self._classify_joints()
         self.lower, self.upper = self._joint_box()
 
@@ -163,9 +164,25 @@ class Robot:
     # ----------------------------------------------------------------------------------------- names
     def frame_id(self, name):
         """Index of frame `name`; KeyError listing the valid names otherwise."""
-        if not isinstance(name, str) or not self.model.existFrame(name):
-            raise KeyError(f"robot {self.name!r} has no frame {name!r}" + _close(str(name), self.frames))
-        return self.model.getFrameId(name)
+        try:
+            return self._frame_ids[name]
+        except (KeyError, TypeError):
+            raise KeyError(f"robot {self.name!r} has no frame {name!r}" + _close(str(name), self.frames)) from None
+
+    @cached_property
+    def _frame_ids(self):
+        ids = {}
+        for i, f in enumerate(self.model.frames):
+            ids.setdefault(f.name, i)          # Pinocchio's getFrameId returns the first frame of a name
+        return ids
+
+    @property
+    def data(self):
+        """A pin.Data of the model, created once and reused by the kinematics loops (not thread-safe: use
+        one Robot per thread or process)."""
+        if self._data is None:
+            self._data = self.model.createData()
+        return self._data
 
     def tangent_index(self, joint):
         """Index in x of a 1-DoF joint given by name (or an int index, checked)."""

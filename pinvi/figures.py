@@ -72,3 +72,51 @@ def fit_figure(problem, mixture, history, path, seed=0):
         axes[1].set_ylabel(f"x[{j}] {problem.robot.tangent_names[j]}", fontsize=8)
         axes[1].set_title("samples of q: the two widest coordinates", fontsize=9)
     save(fig, path)
+
+
+# ------------------------------------------------------------------------------------------ robots in 3-D
+def skeleton_segments(robot, Q, frames=()):
+    """Line segments (N, S, 2, 3) of the kinematic tree at configurations Q (N, nq), from Pinocchio's
+    placements: each joint to its parent joint (a free-flyer's link to the universe left out, the first
+    joint of a fixed-base robot from the world origin), plus each listed frame's parent joint to the frame."""
+    import pinocchio as pin
+
+    m = robot.model
+    d = m.createData()
+    ids = [robot.frame_id(f) for f in frames]
+    Q = np.atleast_2d(np.asarray(Q, float))
+    J = np.empty((len(Q), m.njoints, 3))
+    F = np.empty((len(Q), len(ids), 3))
+    for n, q in enumerate(Q):
+        pin.forwardKinematics(m, d, q)
+        J[n] = [d.oMi[j].translation for j in range(m.njoints)]
+        for i, f in enumerate(ids):
+            F[n, i] = pin.updateFramePlacement(m, d, f).translation
+    pairs = [(int(m.parents[j]), j) for j in range(1, m.njoints)
+             if not (m.parents[j] == 0 and m.joints[j].shortname() == "JointModelFreeFlyer")]
+    segs = [np.stack([J[:, a], J[:, b]], axis=1) for a, b in pairs]
+    for i, f in enumerate(ids):
+        segs.append(np.stack([J[:, int(m.frames[f].parentJoint)], F[:, i]], axis=1))
+    return np.stack(segs, axis=1) if segs else np.zeros((len(Q), 0, 2, 3))
+
+
+def draw_skeletons(ax, segments, color="C0", alpha=0.35, lw=0.8, view=None, limits=None):
+    """Draw (N, S, 2, 3) segments on a 3-D axis; view 'front' (from +x) or 'side' (from +y) fixes the camera
+    and box limits ((3, 2) or from the segments) and hides the ticks."""
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    if len(segments) == 0:
+        return
+    ax.add_collection3d(Line3DCollection(segments.reshape(-1, 2, 3), colors=color, linewidths=lw, alpha=alpha))
+    if view is None:
+        return
+    if limits is None:
+        pts = segments.reshape(-1, 3)
+        limits = np.stack([pts.min(0), pts.max(0)], axis=1)
+    for i, setter in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
+        setter(*limits[i])
+    ax.set_box_aspect(tuple(np.maximum(limits[:, 1] - limits[:, 0], 1e-3)))
+    ax.view_init(elev=8, azim=0 if view == "front" else 90)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_zticks([])

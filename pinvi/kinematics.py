@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from pinvi.robots import Tangent  # noqa: F401  (re-exported: the chart derivative dq/dx)
+
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -50,35 +52,6 @@ class Needs:
                      self.com or other.com, self.hessian_frames | other.hessian_frames, hooks)
 
 
-class Tangent:
-    """dq/dx for a batch, stored by its structure: identity, free-flyer base block (N, 6, 6), or full."""
-
-    def __init__(self, kind, block=None):
-        if kind not in ("identity", "free_flyer", "full"):
-            raise ValueError(f"unknown tangent kind {kind!r}")
-        self.kind, self.block = kind, block
-
-    def apply(self, Jv):
-        """J_x = J_v · dq/dx for Jv of shape (N, ..., nv)."""
-        if self.kind == "identity":
-            return Jv
-        N, nv = Jv.shape[0], Jv.shape[-1]
-        if self.kind == "free_flyer":
-            Jx = Jv.copy()
-            Jx[..., :6] = (Jv[..., :6].reshape(N, -1, 6) @ self.block).reshape(Jv.shape[:-1] + (6,))
-            return Jx
-        return (Jv.reshape(N, -1, nv) @ self.block).reshape(Jv.shape)
-
-    def full_matrix(self, N, nv):
-        """dq/dx as a full (N, nv, nv) array."""
-        if self.kind == "full":
-            return self.block
-        T = np.broadcast_to(np.eye(nv), (N, nv, nv)).copy()
-        if self.kind == "free_flyer":
-            T[:, :6, :6] = self.block
-        return T
-
-
 class Kinematics:
     """Kinematic quantities of a batch of configurations, computed once.
 
@@ -93,7 +66,7 @@ class Kinematics:
         self.X = X
         if X is not None:
             Q = robot.to_q(X) if Q is None else Q
-            tangent = Tangent(*robot.chart_jacobian_block(X)) if tangent is None else tangent
+            tangent = robot.chart_tangent(X) if tangent is None else tangent
         elif Q is None or tangent is None:
             raise ValueError("Kinematics needs X, or Q together with its tangent map")
         self.Q, self.tangent = Q, tangent

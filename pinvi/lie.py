@@ -69,6 +69,50 @@ def jexp6(nu):
     return J
 
 
+def _cross(a, b):
+    """a × b for (N, 3) arrays (component formula: cheaper than np.cross for small rows)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def jexp6_vjp(nu, g):
+    """g · Jexp6(ν) for row vectors g (N, 6), without forming the matrix (cross products only).
+
+    With B = [[Jr, Q], [0, Jr]], Q = Q_left(−v, −ω): (g B)_lin = Jrᵀ g_lin, (g B)_ang = Qᵀ g_lin + Jrᵀ g_ang,
+    Jrᵀ y = y + b ω × y + c ω × (ω × y), and Qᵀ = −½R + c1 (RP + PR − PRP) + c2 (3 PRP − RPP − PPR)
+    + c3 (PPRP + PRPP) with R = [ρ]×, P = [φ]×, ρ = −v, φ = −ω.
+    """
+    v, w = nu[:, :3], nu[:, 3:]
+    theta = np.linalg.norm(w, axis=1)
+    _, b, c = _coefficients(theta)
+    small = theta < 1e-3
+    t = np.where(small, 1.0, theta)
+    t2 = theta**2
+    c1 = np.where(small, 1 / 6 - t2 / 120, (t - np.sin(t)) / t**3)[:, None]
+    c2 = np.where(small, 1 / 24 - t2 / 720, (t**2 + 2 * np.cos(t) - 2) / (2 * t**4))[:, None]
+    c3 = np.where(small, 1 / 120 - t2 / 2520, (2 * t - 3 * np.sin(t) + t * np.cos(t)) / (2 * t**5))[:, None]
+    b, c = b[:, None], c[:, None]
+
+    def jr_t(y):
+        wy = _cross(w, y)
+        return y + b * wy + c * _cross(w, wy)
+
+    y = g[:, :3]
+    rho, phi = -v, -w
+    Py = _cross(phi, y)
+    Ry = _cross(rho, y)
+    RPy, PRy = _cross(rho, Py), _cross(phi, Ry)
+    PRPy = _cross(phi, RPy)
+    PPy = _cross(phi, Py)
+    RPPy, PPRy = _cross(rho, PPy), _cross(phi, PRy)
+    PPRPy, PRPPy = _cross(phi, PRPy), _cross(phi, RPPy)
+    qt = -0.5 * Ry + c1 * (RPy + PRy - PRPy) + c2 * (3 * PRPy - RPPy - PPRy) + c3 * (PPRPy + PRPPy)
+    return np.concatenate([jr_t(y), qt + jr_t(g[:, 3:])], axis=1)
+
+
 def quat_exp(w):
     """Unit quaternion (x, y, z, w) of exp3(ω)."""
     theta = np.linalg.norm(w, axis=-1)

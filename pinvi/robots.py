@@ -70,6 +70,48 @@ def load_robot(name):
         collision_urdf=_resolve(spec.get("collision_urdf")), name=name)
 
 
+class Tangent:
+    """dq/dx for a batch, stored by its structure: identity, free-flyer base block (N, 6, 6), or full.
+
+    A free-flyer tangent may be given by its base twists ν = x[:, :6] (`twist`) instead of the block
+    Jexp6(ν): row vectors are then composed by `lie.jexp6_vjp` and the block is formed only when needed.
+    """
+
+    def __init__(self, kind, block=None, twist=None):
+        if kind not in ("identity", "free_flyer", "full"):
+            raise ValueError(f"unknown tangent kind {kind!r}")
+        self.kind, self._block, self.twist = kind, block, twist
+
+    @property
+    def block(self):
+        if self._block is None and self.twist is not None:
+            self._block = lie.jexp6(self.twist)
+        return self._block
+
+    def apply(self, Jv):
+        """J_x = J_v · dq/dx for Jv of shape (N, ..., nv)."""
+        if self.kind == "identity":
+            return Jv
+        N, nv = Jv.shape[0], Jv.shape[-1]
+        if self.kind == "free_flyer":
+            Jx = Jv.copy()
+            if Jv.ndim == 2 and self._block is None and self.twist is not None:
+                Jx[:, :6] = lie.jexp6_vjp(self.twist, Jv[:, :6])
+            else:
+                Jx[..., :6] = (Jv[..., :6].reshape(N, -1, 6) @ self.block).reshape(Jv.shape[:-1] + (6,))
+            return Jx
+        return (Jv.reshape(N, -1, nv) @ self.block).reshape(Jv.shape)
+
+    def full_matrix(self, N, nv):
+        """dq/dx as a full (N, nv, nv) array."""
+        if self.kind == "full":
+            return self.block
+        T = np.broadcast_to(np.eye(nv), (N, nv, nv)).copy()
+        if self.kind == "free_flyer":
+            T[:, :6, :6] = self.block
+        return T
+
+
 def _close(name, valid):
     near = difflib.get_close_matches(name, valid, n=5)
     hint = f" (did you mean {', '.join(map(repr, near))}?)" if near else ""
@@ -263,6 +305,12 @@ class Robot:
         if self._ff_root:
             return "free_flyer", lie.jexp6(X[:, :6])
         return "identity", None
+
+    def chart_tangent(self, X):
+        """dq/dx as a `kinematics.Tangent` (a free-flyer's Jexp6 blocks formed lazily from x[:, :6])."""
+        if self._ff_root and not self._general:
+            return Tangent("free_flyer", twist=np.array(X[:, :6]))
+        return Tangent(*self.chart_jacobian_block(X))
 
     def posture_x(self, name):
         """Chart coordinates of a posture."""

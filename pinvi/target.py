@@ -91,7 +91,7 @@ class Target:
         """One Kinematics per group of terms (x itself, and each IK projection)."""
         robot = self.robot
         Q = robot.to_q(X)
-        tangent = Tangent(*robot.chart_jacobian_block(X))
+        tangent = robot.chart_tangent(X)
         out = {}
         for at, (needs, _) in self._groups.items():
             if at is None:

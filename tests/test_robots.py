@@ -113,3 +113,18 @@ def test_robot_files_are_found_through_importlib_resources():
     import importlib.resources
     files = {f.name for f in importlib.resources.files("pinvi.robot_files").iterdir()}
     assert {"planar2.urdf", "planar10.urdf", "bimanual5.urdf", "talos.json", "panda.json"} <= files
+
+
+def test_free_flyer_tangent_composes_vectors_without_the_block():
+    from pinvi import lie
+    from pinvi.robots import Tangent
+    rng = np.random.default_rng(4)
+    nu = rng.normal(size=(50, 6)) * 0.7
+    nu[0] = 0.0
+    nu[1, 3:] = 1e-5                                      # small-angle branch
+    g = rng.normal(size=(50, 34))
+    lazy = Tangent("free_flyer", twist=nu).apply(g)
+    eager = Tangent("free_flyer", lie.jexp6(nu)).apply(g)
+    np.testing.assert_allclose(lazy, eager, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(lie.jexp6_vjp(nu, g[:, :6]), np.einsum("ni,nij->nj", g[:, :6], lie.jexp6(nu)),
+                               atol=1e-12)

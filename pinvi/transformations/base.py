@@ -69,3 +69,11 @@ def select_rows(rows, dim):
     if rows.ndim != 1 or len(rows) == 0 or rows.min() < 0 or rows.max() >= dim or len(set(rows)) != len(rows):
         raise ValueError(f"rows must be distinct indices in [0, {dim}), got {rows.tolist()}")
     return rows
+
+
+def row_index(rows):
+    """A slice for contiguous increasing rows (indexing then gives views, not copies), else the rows."""
+    rows = np.asarray(rows)
+    if len(rows) and np.all(np.diff(rows) == 1):
+        return slice(int(rows[0]), int(rows[-1]) + 1)
+    return rows

@@ -13,7 +13,7 @@ import numpy as np
 
 from pinvi.kinematics import Needs
 from pinvi.lie import skew
-from pinvi.transformations.base import Transformation, select_rows
+from pinvi.transformations.base import Transformation, row_index, select_rows
 
 
 def point_on_frame(kin, frame, offset):
@@ -38,6 +38,7 @@ class FramePosition(Transformation):
         self.offset = None if offset is None else np.asarray(offset, dtype=float).reshape(3)
         self.rows = select_rows(rows, 3)
         self.dim = len(self.rows)
+        self._rows = row_index(self.rows)
         self.name = f"position({frame})"
 
     def needs(self, robot):
@@ -45,10 +46,10 @@ class FramePosition(Transformation):
         return Needs(frames={self.frame})
 
     def value(self, kin):
-        return point_position(kin, self.frame, self.offset)[:, self.rows]
+        return point_position(kin, self.frame, self.offset)[:, self._rows]
 
     def jacobian_v(self, kin):
-        return point_on_frame(kin, self.frame, self.offset)[1][:, self.rows]
+        return point_on_frame(kin, self.frame, self.offset)[1][:, self._rows]
 
 
 class FrameRotation(Transformation):
@@ -92,6 +93,7 @@ class RelativePosition(Transformation):
         self.frame_a, self.frame_b, self.expressed_in = frame_a, frame_b, expressed_in
         self.rows = select_rows(rows, 3)
         self.dim = len(self.rows)
+        self._rows = row_index(self.rows)
         self.name = f"relative({frame_a}-{frame_b})"
 
     def needs(self, robot):
@@ -103,7 +105,7 @@ class RelativePosition(Transformation):
         d = kin.position(self.frame_a) - kin.position(self.frame_b)
         if self.expressed_in == "b":
             d = np.einsum("nji,nj->ni", kin.rotation(self.frame_b), d)
-        return d[:, self.rows]
+        return d[:, self._rows]
 
     def jacobian_v(self, kin):
         a, b = self.frame_a, self.frame_b
@@ -112,4 +114,4 @@ class RelativePosition(Transformation):
         if self.expressed_in == "b":
             d = kin.position(a) - kin.position(b)
             J = np.swapaxes(kin.rotation(b), 1, 2) @ (J + skew(d) @ Jb[:, 3:])
-        return J[:, self.rows]
+        return J[:, self._rows]

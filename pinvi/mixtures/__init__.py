@@ -11,7 +11,13 @@ FAMILIES = {"gaussian": GaussianMixture, "banana": BananaMixture}
 
 
 def load(path):
-    """Read a mixture file of any family (see `Mixture.save`)."""
+    """Read a mixture file of any family (see `Mixture.save`; conditional mixtures of experts too)."""
+    import numpy as np
+    with np.load(path, allow_pickle=False) as z:
+        family = str(z["family"]) if "family" in z.files else None
+    if family == "conditional_gaussian":
+        from .conditional import ConditionalGaussianMixture
+        return ConditionalGaussianMixture.load(path)
     return Mixture.load(path)
 
 

@@ -1,0 +1,331 @@
+"""Conditional experiments (benchmarks.md, "conditional"): one mixture of experts q(x | y) per problem, trained over
+p(y), evaluated on held-out task parameters never used in training, against per-target Gaussian mixtures.
+
+    python scripts/conditional.py                         # full: panda7c, talos34c, talos34f, K = 50
+    python scripts/conditional.py --quick --out /tmp/cq   # CI smoke run (small K, few steps, 3 targets)
+    python scripts/conditional.py --problems panda7c --steps 4000 --reference 50 --out results/conditional
+
+Per problem, into OUT/PROBLEM/: model.npz (`ConditionalGaussianMixture.save`), history.csv, checkpoint.npz
+(--resume continues from it), heldout.csv (one row per held-out target), figure.png (samples for three
+held-out targets); into OUT/: results.csv (one row per problem) and results.md (the table, settings, commands).
+
+Metrics per held-out y (1000 samples of q(· | y) unless said): success rate (the benchmark's per-sample check),
+mean gripper position error, −ELBO at y (n fresh samples, ± standard error), spread (mean per-coordinate std of
+the successful samples, `pinvi.metrics.spread`), the time to draw 1000 samples for that new y; and for the first
+--reference targets the same for a Gaussian mixture with the same K fitted to that single target.
+"""
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from pinvi import metrics
+from pinvi.conditional import fit_conditional, initial_conditional, neg_elbo_at
+from pinvi.fit import fit
+from pinvi.initialise import initial_mixture
+from pinvi.mixtures.conditional import ConditionalGaussianMixture
+from pinvi.problems_conditional import make_problem
+
+# conditional training: steps, tasks per step, samples per task and component; per-target reference fits.
+# score: the score term for the first fraction of the steps, then the score-free gradient (`fit_conditional`);
+# on talos the score-free gradient was unstable early (ill-conditioned factors), so it keeps the score term
+FULL = {
+    "panda7c": dict(steps=3000, tasks=8, samples=4, score=0.3, ref_steps=1000, ref_samples=10),
+    "talos34c": dict(steps=1500, tasks=8, samples=2, score=1.0, ref_steps=300, ref_samples=10),
+    "talos34f": dict(steps=1500, tasks=8, samples=2, score=1.0, ref_steps=300, ref_samples=10),
+}
+QUICK = {name: dict(steps=40, tasks=2, samples=1, score=1.0, ref_steps=30, ref_samples=2) for name in FULL}
+
+
+def parser():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="conditional-out", help="output folder (default: conditional-out)")
+    ap.add_argument("--quick", action="store_true", help="CI smoke run: K = 8, few steps, 3 held-out targets")
+    ap.add_argument("--problems", default="panda7c,talos34c,talos34f", help="comma-separated problem names")
+    ap.add_argument("--components", "-K", type=int, help="K (default 50; 8 with --quick)")
+    ap.add_argument("--steps", type=int, help="conditional training steps (default per problem)")
+    ap.add_argument("--tasks", type=int, help="task parameters drawn per step")
+    ap.add_argument("--samples", type=int, help="samples per task and component")
+    ap.add_argument("--score", type=float, help="fraction of the steps with the score term (default per problem)")
+    ap.add_argument("--gate", choices=["softmax", "gaussian"], default="softmax")
+    ap.add_argument("--heldout", type=int, help="held-out targets (default 50; 3 with --quick)")
+    ap.add_argument("--reference", type=int, help="held-out targets that also get a per-target Gaussian mixture "
+                    "(default: all held-out targets; 1 with --quick)")
+    ap.add_argument("--ref-steps", type=int, help="steps of each per-target reference fit (default per problem)")
+    ap.add_argument("--ref-samples", type=int, help="samples per component and step of the reference fits")
+    ap.add_argument("--no-train", action="store_true", help="evaluate OUT/PROBLEM/model.npz instead of training")
+    ap.add_argument("--elbo-samples", type=int, help="samples per −ELBO estimate (default 10000; 1000 with --quick)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resume", action="store_true", help="continue the conditional fits from their checkpoints")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def sample_timing(model, y, rng, repeats=5):
+    """Seconds to draw 1000 samples at a new y (best of `repeats` calls, the first one included as 'first')."""
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        model.sample(y, 1000, rng)
+        times.append(time.perf_counter() - t)
+    return times[0], min(times)
+
+
+def evaluate(problem, sampler_of, y, rng, n_elbo):
+    """Metrics of a sampler/density at task y: `sampler_of` is q(· | y) as an unconditional mixture."""
+    q = sampler_of
+    X = q.sample(1000, rng)
+    ok, per = problem.success(X, y)
+    err = problem.gripper_error(X, y)
+    try:
+        ne = metrics.neg_elbo(q, problem.at(y), n=n_elbo, rng=rng)
+        ne_value, ne_se = ne.value, ne.stderr
+    except (ValueError, np.linalg.LinAlgError) as exc:          # reported as NaN, the run goes on
+        print(f"   −ELBO at y = {np.round(y, 3).tolist()} failed: {exc}", file=sys.stderr)
+        ne_value = ne_se = float("nan")
+    sp = metrics.spread(X, success=ok) if ok.sum() > 1 else {"mean": float("nan")}
+    return {"success": float(ok.mean()), "gripper_error": float(err.mean()), "neg_elbo": ne_value,
+            "neg_elbo_se": ne_se, "spread": sp["mean"],
+            **{f"success_{k}": float(v.mean()) for k, v in per.items()}}
+
+
+def reference_fit(problem, y, K, steps, samples, seed):
+    """A Gaussian mixture with K components fitted to the single target y (the unconditional pipeline)."""
+    target = problem.at(y)
+    view = SimpleNamespace(lower=problem.lower, upper=problem.upper, target=target)
+    q, ev0 = initial_mixture(view, K, "gaussian", seed=seed)
+    t = time.perf_counter()
+    r = fit(target, q, steps=steps, samples=samples, seed=seed, progress=False, evaluations_offset=ev0)
+    return q, time.perf_counter() - t, r.evaluations
+
+
+# ------------------------------------------------------------------------------------------ figure
+def _tree_points(robot, q, frame):
+    """Joint origins (njoints + 1, 3) with the gripper frame last, the parent-child segments, and the CoM."""
+    import pinocchio as pin
+    m = robot.model
+    d = m.createData()
+    pin.forwardKinematics(m, d, q)
+    fid = m.getFrameId(frame)
+    tip = pin.updateFramePlacement(m, d, fid).translation
+    P = np.array([d.oMi[j].translation for j in range(m.njoints)] + [tip])
+    first = 2 if robot.free_flyer else 1
+    segs = [(m.parents[j], j) for j in range(first, m.njoints) if m.parents[j] >= first - 1]
+    segs.append((m.frames[fid].parentJoint, m.njoints))
+    return P, segs, pin.centerOfMass(m, d, q)
+
+
+def _hull(P):
+    from scipy.spatial import ConvexHull
+    return P[ConvexHull(P).vertices]
+
+
+def _mean(a):
+    a = np.asarray(a, float)
+    return float(np.mean(a[np.isfinite(a)])) if np.any(np.isfinite(a)) else float("nan")
+
+
+def figure(problem, model, Ys, path, seed=0, n=25):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+    from pinvi.problems_conditional import foot_targets, sole_corners
+    from pinvi.problems import RIGHT_SOLE
+    rng = np.random.default_rng(seed)
+    robot = problem.robot
+    talos = robot.free_flyer
+    frame = next(t for t in problem.target.terms if t.name == "gripper").transformation.frame
+    views = [(1, 2, "y", "z"), (0, 1, "x", "y")] if talos else [(0, 2, "x", "z"), (0, 1, "x", "y")]
+    fig, axes = plt.subplots(2, len(Ys), figsize=(4.2 * len(Ys), 7.5), squeeze=False)
+    for col, y in enumerate(Ys):
+        X = model.sample(y, n, rng)
+        ok, _ = problem.success(X, y)
+        Q = robot.to_q(X)
+        g = problem.gripper_target(np.asarray(y)[None])[0]
+        for row, (a, b, la, lb) in enumerate(views):
+            ax = axes[row, col]
+            for i, q in enumerate(Q):
+                P, segs, com = _tree_points(robot, q, frame)
+                colour = "tab:blue" if ok[i] else "tab:red"
+                for p0, p1 in segs:
+                    ax.plot(P[[p0, p1], a], P[[p0, p1], b], "-", color=colour, lw=0.6, alpha=0.35)
+                if talos and row == 1:
+                    ax.plot(com[0], com[1], ".", color="k", ms=3)
+            ax.plot(g[a], g[b], "*", color="tab:orange", ms=12, mec="k", label="gripper target")
+            if talos and row == 1:
+                Y1 = np.asarray(y)[None] if problem.name == "talos34f" else np.zeros((1, 3))
+                pos, _ = foot_targets(Y1)
+                for c in (sole_corners(pos[:, :2], Y1[:, 2])[0], sole_corners(RIGHT_SOLE[None, :2], np.zeros(1))[0]):
+                    ax.add_patch(Polygon(c, closed=True, fill=False, ec="tab:green", lw=1.2))
+                corners = np.concatenate([sole_corners(pos[:, :2], Y1[:, 2])[0],
+                                          sole_corners(RIGHT_SOLE[None, :2], np.zeros(1))[0]])
+                ax.add_patch(Polygon(_hull(corners), closed=True, fill=False, ec="tab:green", lw=0.8, ls="--"))
+            ax.set_xlabel(la)
+            ax.set_ylabel(lb)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.grid(alpha=0.3)
+            if row == 0:
+                ax.set_title(f"{problem.name}: y = {np.array2string(np.asarray(y), precision=2)}\n"
+                             f"{n} samples, {ok.mean():.0%} succeed (red: fail)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------ one problem
+def run_problem(name, args, out, log):
+    settings = dict((QUICK if args.quick else FULL)[name])
+    for key in ("steps", "tasks", "samples", "score", "ref_steps", "ref_samples"):
+        if getattr(args, key) is not None:
+            settings[key] = getattr(args, key)
+    K = args.components or (8 if args.quick else 50)
+    n_held = args.heldout or (3 if args.quick else 50)
+    n_ref = n_held if args.reference is None and not args.quick else (args.reference if args.reference is not None
+                                                                      else 1)
+    n_ref = min(n_ref, n_held)
+    n_elbo = args.elbo_samples or (1000 if args.quick else 10000)
+    folder = out / name
+    folder.mkdir(parents=True, exist_ok=True)
+    problem = make_problem(name)
+    print(f"== {name}: K = {K}, {settings['steps']} steps, {settings['tasks']} tasks x {settings['samples']} "
+          f"samples per component a step, gate {args.gate}, seed {args.seed}", file=log, flush=True)
+
+    if args.no_train:                    # evaluate a trained model again (e.g. against other reference fits)
+        model = ConditionalGaussianMixture.load(folder / "model.npz")
+        K = model.n_components
+        hist = np.genfromtxt(folder / "history.csv", delimiter=",", names=True)
+        r = SimpleNamespace(steps=int(hist["step"][-1]) + 1, evaluations=int(hist["evaluations"][-1]),
+                            seconds=float(hist["seconds"][-1]), stopped=None,
+                            history={"repaired": hist["repaired"] if "repaired" in hist.dtype.names else []})
+    else:
+        model = initial_conditional(problem.lower, problem.upper, K, problem.sampler, seed=args.seed, gate=args.gate)
+        r = fit_conditional(problem.target, model, problem.sampler, steps=settings["steps"], tasks=settings["tasks"],
+                            samples=settings["samples"], score=float(settings["score"]), seed=args.seed,
+                            progress=not args.quiet, progress_every=30.0,
+                            checkpoint=folder / "checkpoint.npz", resume=args.resume, out=log)
+        model.save(folder / "model.npz", metadata={"problem": name, "seed": args.seed, "q_ref": problem.robot.q_ref})
+        r.save_history(folder / "history.csv")
+    train_seconds = r.seconds
+    print(f"   trained in {train_seconds:.1f} s ({r.evaluations} target evaluations)"
+          + (f"; {r.stopped}" if r.stopped else ""), file=log, flush=True)
+
+    # held-out targets: a separate random stream, never drawn in training
+    rng_held = np.random.default_rng([args.seed, 2024])
+    Yh = problem.sampler(n_held, rng_held)
+    rows = []
+    rng = np.random.default_rng([args.seed, 7])
+    for i, y in enumerate(Yh):
+        first, best = sample_timing(model, y, rng)
+        row = {"target": i, **{f"y_{k}": float(v) for k, v in zip(problem.task_names, y)},
+               "sample_ms_first": 1e3 * first, "sample_ms_best": 1e3 * best}
+        row.update({f"cond_{k}": v for k, v in evaluate(problem, model.at(y), y, rng, n_elbo).items()})
+        if i < n_ref:
+            q, secs, evals = reference_fit(problem, y, K, settings["ref_steps"], settings["ref_samples"],
+                                           args.seed + 1 + i)
+            row.update({f"ref_{k}": v for k, v in evaluate(problem, q, y, rng, n_elbo).items()})
+            row.update(ref_seconds=secs, ref_evaluations=evals)
+        rows.append(row)
+        if not args.quiet:
+            ref = f"  ref −ELBO {row['ref_neg_elbo']:.2f} succ {row['ref_success']:.2f}" if i < n_ref else ""
+            print(f"   held-out {i + 1:2d}/{n_held}: success {row['cond_success']:.2f}  error "
+                  f"{1e3 * row['cond_gripper_error']:.1f} mm  −ELBO {row['cond_neg_elbo']:.2f}{ref}", file=log,
+                  flush=True)
+    keys = list(dict.fromkeys(k for row in rows for k in row))
+    suffix = "" if not args.no_train else f"_ref{settings['ref_steps']}x{settings['ref_samples']}"
+    with open(folder / f"heldout{suffix}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    if not args.no_train:
+        figure(problem, model, Yh[:3], folder / "figure.png", seed=args.seed)
+
+    col = lambda k, sub=None: np.array([row[k] for row in (rows if sub is None else rows[:sub]) if k in row], float)
+    summary = {
+        "problem": name, "K": K, "gate": args.gate, "seed": args.seed, "steps": r.steps,
+        "tasks_per_step": settings["tasks"], "samples_per_component": settings["samples"],
+        "score_fraction": float(settings["score"]),
+        "train_evaluations": r.evaluations, "train_seconds": train_seconds, "stopped": r.stopped or "",
+        "repaired_factors": int(np.sum(r.history.get("repaired", []))),
+        "heldout": n_held, "success": float(np.mean(col("cond_success"))),
+        "gripper_error_mm": 1e3 * float(np.mean(col("cond_gripper_error"))),
+        "neg_elbo_median": float(np.nanmedian(col("cond_neg_elbo"))),
+        "neg_elbo_mean": _mean(col("cond_neg_elbo")),
+        "spread": _mean(col("cond_spread")),
+        "sample_ms_median": float(np.median(col("sample_ms_first"))),
+        "sample_ms_best": float(np.min(col("sample_ms_best"))), "sample_ms_max": float(np.max(col("sample_ms_first"))),
+        "reference_targets": n_ref,
+    }
+    if n_ref:
+        summary.update({
+            "cond_neg_elbo_median_on_ref": float(np.nanmedian(col("cond_neg_elbo", n_ref))),
+            "ref_neg_elbo_median": float(np.nanmedian(col("ref_neg_elbo"))),
+            "neg_elbo_gap_median": float(np.nanmedian(col("cond_neg_elbo", n_ref) - col("ref_neg_elbo"))),
+            "ref_success": float(np.mean(col("ref_success"))),
+            "ref_gripper_error_mm": 1e3 * float(np.mean(col("ref_gripper_error"))),
+            "ref_spread": _mean(col("ref_spread")),
+            "ref_seconds_per_target": float(np.mean(col("ref_seconds"))),
+            "ref_evaluations_per_target": float(np.mean(col("ref_evaluations"))),
+            "ref_steps": settings["ref_steps"], "ref_samples": settings["ref_samples"],
+        })
+    (folder / f"summary{suffix}.json").write_text(json.dumps(summary, indent=2))
+    print("   " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in summary.items()),
+          file=log, flush=True)
+    return summary
+
+
+def write_tables(summaries, out, argv, suffix=""):
+    keys = list(dict.fromkeys(k for s in summaries for k in s))
+    with open(out / f"results{suffix}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(summaries)
+    fmt = lambda v, p=3: "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else \
+        (f"{v:.{p}g}" if isinstance(v, float) else str(v))
+    lines = ["# Conditional mixtures of experts (benchmarks.md, \"conditional\")", "",
+             f"Command: `python scripts/conditional.py {' '.join(argv)}`", "",
+             "Held-out targets: drawn from p(y) with a separate random stream, never used in training. Per target, "
+             "1000 samples of q(· | y) for the success rate, the gripper error and the spread (mean per-coordinate "
+             "std of the successful samples); −ELBO from fresh samples. Reference: a Gaussian mixture with the same K "
+             "fitted to that single target.", "",
+             "| problem | K | steps | train evals | train s | success | gripper err (mm) | −ELBO median | spread | "
+             "1000 samples (ms, median) | ref targets | ref −ELBO median | gap median (cond − ref) | ref success | "
+             "ref err (mm) | ref spread | ref s per target |",
+             "|" + " --- |" * 17]
+    for s in summaries:
+        lines.append("| " + " | ".join(fmt(s.get(k)) for k in (
+            "problem", "K", "steps", "train_evaluations", "train_seconds", "success", "gripper_error_mm",
+            "neg_elbo_median", "spread", "sample_ms_median", "reference_targets", "ref_neg_elbo_median",
+            "neg_elbo_gap_median", "ref_success", "ref_gripper_error_mm", "ref_spread", "ref_seconds_per_target")) + " |")
+    lines += ["", "Files per problem: model.npz, history.csv, heldout.csv, summary.json, figure.png (samples for three "
+              "held-out targets: blue succeed, red fail)."]
+    (out / f"results{suffix}.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    args = parser().parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = [n.strip() for n in args.problems.split(",") if n.strip()]
+    for n in names:
+        if n not in FULL:
+            print(f"conditional.py: unknown problem {n!r}; problems: {', '.join(FULL)}", file=sys.stderr)
+            return 2
+    summaries = []
+    for n in names:
+        summaries.append(run_problem(n, args, out, sys.stderr))
+        write_tables(summaries, out, argv, "" if not args.no_train else f"_ref{args.ref_steps}x{args.ref_samples}")
+    tag = "" if not args.no_train else f"_ref{args.ref_steps}x{args.ref_samples}"
+    print(f"wrote {out / f'results{tag}.csv'}, {out / f'results{tag}.md'} and per-problem folders", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

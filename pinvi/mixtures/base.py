@@ -85,7 +85,30 @@ def _check_metadata(metadata):
     return out
 
 
-class Mixture:
+class ParameterStore:
+    """Named unconstrained parameter arrays (`_params`) that an optimiser updates in place."""
+
+    @property
+    def params(self):
+        """The live dict of unconstrained parameter arrays (update in place or through `set_params`)."""
+        return self._params
+
+    def get_params(self):
+        """A deep copy of `params`."""
+        return {k: v.copy() for k, v in self._params.items()}
+
+    def set_params(self, new):
+        """Copy the arrays of `new` (same keys and shapes as `params`; a subset is fine) into `params`."""
+        for key, value in new.items():
+            if key not in self._params:
+                raise KeyError(f"unknown parameter {key!r}; the parameters are {list(self._params)}")
+            value = np.asarray(value, dtype=float)
+            if value.shape != self._params[key].shape:
+                raise ValueError(f"parameter {key!r} must have shape {self._params[key].shape}, got {value.shape}")
+            self._params[key][...] = value
+
+
+class Mixture(ParameterStore):
     """Base class of the mixture families (do not instantiate directly)."""
 
     family = None
@@ -151,25 +174,6 @@ class Mixture:
         self.metadata = _check_metadata(metadata)
 
     # ------------------------------------------------------------------ parameters
-    @property
-    def params(self):
-        """The live dict of unconstrained parameter arrays (update in place or through `set_params`)."""
-        return self._params
-
-    def get_params(self):
-        """A deep copy of `params`."""
-        return {k: v.copy() for k, v in self._params.items()}
-
-    def set_params(self, new):
-        """Copy the arrays of `new` (same keys and shapes as `params`; a subset is fine) into `params`."""
-        for key, value in new.items():
-            if key not in self._params:
-                raise KeyError(f"unknown parameter {key!r}; the parameters are {list(self._params)}")
-            value = np.asarray(value, dtype=float)
-            if value.shape != self._params[key].shape:
-                raise ValueError(f"parameter {key!r} must have shape {self._params[key].shape}, got {value.shape}")
-            self._params[key][...] = value
-
     def copy(self):
         new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)

@@ -38,7 +38,7 @@ File format (`save` / `load`, an .npz; plain y units, so the file is usable with
 import numpy as np
 
 from ..errors import NonFiniteError, check_batch, check_finite
-from .base import LOG_2PI, _check_metadata, _logsumexp0
+from .base import LOG_2PI, ParameterStore, _check_metadata, _logsumexp0
 from .gaussian import GaussianMixture
 
 GATES = ("softmax", "gaussian")
@@ -108,7 +108,7 @@ def _tri_inv(L, what="chol"):
             return out
 
 
-class ConditionalGaussianMixture:
+class ConditionalGaussianMixture(ParameterStore):
     """K Gaussian components in D dimensions whose means and weights depend on a task parameter y ∈ R^dy.
 
     ConditionalGaussianMixture(c (K, D), W=None (K, D, dy) default 0, chol=None (K, D, D) default I,
@@ -199,24 +199,7 @@ class ConditionalGaussianMixture:
         self.metadata = _check_metadata(metadata)
 
     # ------------------------------------------------------------------ parameters
-    @property
-    def params(self):
-        """The live dict of unconstrained parameter arrays (normalised ỹ units; see the module docstring)."""
-        return self._params
-
-    def get_params(self):
-        return {k: v.copy() for k, v in self._params.items()}
-
-    def set_params(self, new):
-        """Copy the arrays of `new` (same keys and shapes as `params`; a subset is fine) into `params`."""
-        for key, value in new.items():
-            if key not in self._params:
-                raise KeyError(f"unknown parameter {key!r}; the parameters are {list(self._params)}")
-            value = np.asarray(value, dtype=float)
-            if value.shape != self._params[key].shape:
-                raise ValueError(f"parameter {key!r} must have shape {self._params[key].shape}, got {value.shape}")
-            self._params[key][...] = value
-
+    # `params` (in normalised ỹ units, see the module docstring), get_params, set_params: ParameterStore
     def copy(self):
         new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)

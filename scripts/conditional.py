@@ -26,7 +26,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from pinvi import metrics
-from pinvi.conditional import fit_conditional, initial_conditional, neg_elbo_at
+from pinvi.conditional import fit_conditional, initial_conditional
 from pinvi.fit import fit
 from pinvi.initialise import initial_mixture
 from pinvi.mixtures.conditional import ConditionalGaussianMixture

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pinvi.metrics import PLANAR4_GOALS, neg_elbo, planar4_modes
+from pinvi.metrics import neg_elbo, planar4_modes
 from pinvi.mixtures import GaussianMixture
 from pinvi.problems import make_problem
 from pinvi.strategies import climb, cluster_labels, fit_ngvi, normal_starts, select_starts

@@ -10,7 +10,7 @@ import numpy as np
 from scipy.special import erfcx, log_ndtr
 
 from pinvi.errors import check_finite
-from pinvi.experts.base import Expert, Param, per_sample_shape, positive
+from pinvi.experts.base import Expert, Param, positive
 
 _SQRT_2_OVER_PI = float(np.sqrt(2.0 / np.pi))
 

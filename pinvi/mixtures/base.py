@@ -107,6 +107,21 @@ class ParameterStore:
                 raise ValueError(f"parameter {key!r} must have shape {self._params[key].shape}, got {value.shape}")
             self._params[key][...] = value
 
+    def copy(self):
+        """A copy with its own parameter arrays and metadata."""
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new._params = self.get_params()
+        new.metadata = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.metadata.items()}
+        return new
+
+    def check_params_finite(self):
+        """Raise NonFiniteError naming the mixture parameter that holds a NaN or an infinity."""
+        for key, value in self._params.items():
+            if not np.all(np.isfinite(value)):
+                raise NonFiniteError(f"mixture parameter {key!r} has non-finite entries "
+                                     f"(the {self.family} mixture's own numbers went non-finite)")
+
 
 class Mixture(ParameterStore):
     """Base class of the mixture families (do not instantiate directly)."""
@@ -173,20 +188,7 @@ class Mixture(ParameterStore):
         self._params = params
         self.metadata = _check_metadata(metadata)
 
-    # ------------------------------------------------------------------ parameters
-    def copy(self):
-        new = object.__new__(type(self))
-        new.__dict__.update(self.__dict__)
-        new._params = self.get_params()
-        new.metadata = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.metadata.items()}
-        return new
-
-    def check_params_finite(self):
-        """Raise NonFiniteError naming the mixture parameter that holds a NaN or an infinity."""
-        for key, value in self._params.items():
-            if not np.all(np.isfinite(value)):
-                raise NonFiniteError(f"mixture parameter {key!r} has non-finite entries "
-                                     f"(the {self.family} mixture's own numbers went non-finite)")
+    # ------------------------------------------------------------------ parameters (see ParameterStore)
 
     @property
     def n_components(self):

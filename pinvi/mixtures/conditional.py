@@ -201,18 +201,9 @@ class ConditionalGaussianMixture(ParameterStore):
     # ------------------------------------------------------------------ parameters
     # `params` (in normalised ỹ units, see the module docstring), get_params, set_params: ParameterStore
     def copy(self):
-        new = object.__new__(type(self))
-        new.__dict__.update(self.__dict__)
-        new._params = self.get_params()
+        new = super().copy()
         new.y_shift, new.y_scale = self.y_shift.copy(), self.y_scale.copy()
-        new.metadata = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.metadata.items()}
         return new
-
-    def check_params_finite(self):
-        for key, value in self._params.items():
-            if not np.all(np.isfinite(value)):
-                raise NonFiniteError(f"mixture parameter {key!r} has non-finite entries "
-                                     f"(the conditional mixture's own numbers went non-finite)")
 
     @property
     def gate_keys(self):

@@ -166,10 +166,10 @@ class Target:
             lp = sum(v[1] for v in terms.values())
             return lp / self._temperature, self._filtered_gradient(terms) / self._temperature
         # the plain gradient: cotangents pulled back to v are summed per kinematics and composed once
-        lp, g, g_v = 0.0, 0.0, {}
+        lp, g, g_v, parts = 0.0, 0.0, {}, []
         for t, kin, u, lp_t, du, J in self._term_loop(X, True, y):
             gt, space = t.transformation.pullback(kin, du, J)
-            self._check(t, X, lp_t, gt)
+            parts.append((t, lp_t, gt))
             lp = lp + lp_t
             if space == "v":
                 g_v[id(kin)] = (kin, g_v[id(kin)][1] + gt if id(kin) in g_v else gt)
@@ -177,6 +177,10 @@ class Target:
                 g = g + gt
         for kin, gv in g_v.values():
             g = g + kin.tangent.apply(gv)
+        if not (np.all(np.isfinite(lp)) and np.all(np.isfinite(g))):
+            for t, lp_t, gt in parts:                  # name the term it came from
+                self._check(t, X, lp_t, gt)
+            raise NonFiniteError("the target's log-density or gradient is non-finite (summing the terms)")
         return lp / self._temperature, g / self._temperature
 
     def cost(self, X, y=None):

@@ -103,6 +103,8 @@ def test_non_finite_term_is_named():
     t = Target(r, [Term(JointCoordinates(), box, name="limits")])
     with pytest.raises(NonFiniteError, match="term 'limits'.*sample 0"):
         t.log_prob(np.array([[1e200, 0.0]]))
+    with pytest.raises(NonFiniteError, match="term 'limits'.*sample 1"):
+        t.log_prob_and_grad(np.array([[0.0, 0.0], [1e200, 0.0]]))
 
 
 def test_planar4_constants():

@@ -45,7 +45,8 @@ import numpy as np
 
 from pinvi.adam import Adam
 from pinvi.errors import NonFiniteError, check_finite
-from pinvi.fit import HISTORY_KEYS, FitResult, _load_checkpoint, _save_checkpoint
+from pinvi.fit import (HISTORY_KEYS, FitResult, _load_checkpoint, _save_checkpoint, cosine_decay,
+                       progress_line, record_step, stop_message)
 from pinvi.mixtures.conditional import (ConditionalGaussianMixture, _log_softmax_rows, _raw_grad)
 
 DEFAULT_LR = {"logits": 0.05, "gate_A": 0.05, "gate_means": 0.05, "gate_chol_raw": 0.05,
@@ -461,23 +462,19 @@ def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, l
             with_score = bool(score) if isinstance(score, (bool, np.bool_)) else step < score * steps
             value, grads, info = neg_elbo_and_grad(model, target, Y, samples, rng=rng, score=with_score)
             frozen = tuple(model.gate_keys) if step < gate_steps or K == 1 else ()
-            decay = lr_final + (1 - lr_final) * 0.5 * (1 + np.cos(np.pi * step / max(steps, 1)))
-            opt.step(model.params, grads, lr_scale=decay * settings.get("lr_scale", 1.0), frozen=frozen)
+            lr_scale = cosine_decay(step, steps, lr_final) * settings.get("lr_scale", 1.0)
+            opt.step(model.params, grads, lr_scale=lr_scale, frozen=frozen)
             model.check_params_finite()
             repaired = 0 if max_condition is None else len(_repair_factors(model, opt, max_condition))
-        except NonFiniteError as exc:
+        except (NonFiniteError, np.linalg.LinAlgError) as exc:
             model.set_params(good)
-            stopped = f"stopped at step {step}: {exc}; the parameters of step {step - 1} are kept"
+            stopped = stop_message(step, exc)
             print(f"pinvi fit_conditional: {stopped}", file=out)
             break
         evaluations += info["evaluations"]
         temperature = getattr(target, "temperature", 1.0)
-        neg_elbo = -info["entropy"] - temperature * info["expected_log_p"]
         elapsed = time.perf_counter() - t0
-        for k, v in zip(HISTORY_KEYS + ("repaired",), (step, neg_elbo, info["entropy"],
-                                                        temperature * info["expected_log_p"], evaluations, elapsed,
-                                                        temperature, repaired)):
-            history[k].append(v)
+        neg_elbo = record_step(history, step, info, evaluations, elapsed, temperature, repaired=repaired)
         if reseed_every and step >= gate_steps and (step + 1) % reseed_every == 0 and step + 1 < steps:
             _reseed(model, opt, info, reseed_threshold)
         if callback is not None:
@@ -485,8 +482,7 @@ def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, l
         if progress and (time.perf_counter() - last_print >= progress_every or step + 1 == steps):
             last_print = time.perf_counter()
             rate = (step + 1 - start) / max(elapsed - seconds_before, 1e-9)
-            print(f"step {step + 1:6d}/{steps}  -ELBO {neg_elbo:12.4f}  entropy {info['entropy']:9.3f}  "
-                  f"T {temperature:7.3g}  evals {evaluations:9d}  {elapsed:7.1f} s  {rate:7.1f} steps/s",
+            print(progress_line(step, steps, neg_elbo, info["entropy"], temperature, evaluations, elapsed, rate),
                   file=out, flush=True)
         if checkpoint is not None and (step + 1) % checkpoint_every == 0:
             _save_checkpoint(checkpoint, model, opt, rng, history, step + 1, evaluations, elapsed)

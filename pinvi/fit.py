@@ -73,6 +73,34 @@ def anneal(t0, t1=1.0, fraction=0.5, kind="geometric"):
     return schedule
 
 
+def cosine_decay(step, steps, lr_final):
+    """Step-size multiplier decaying by a cosine from 1 at step 0 to lr_final at the last step."""
+    return lr_final + (1 - lr_final) * 0.5 * (1 + np.cos(np.pi * step / max(steps, 1)))
+
+
+def stop_message(step, exc):
+    """The message of a fit stopped by a non-finite number or a singular factor at `step`."""
+    where = "" if isinstance(exc, NonFiniteError) else "a mixture factor became singular: "
+    return f"stopped at step {step}: {where}{exc}; the parameters of step {step - 1} are kept"
+
+
+def record_step(history, step, info, evaluations, elapsed, temperature, **extra):
+    """Append one history row (HISTORY_KEYS, then `extra`); return the −ELBO of the untempered target,
+    log p̃ = T · (tempered log p̃)."""
+    neg_elbo = -info["entropy"] - temperature * info["expected_log_p"]
+    row = (step, neg_elbo, info["entropy"], temperature * info["expected_log_p"], evaluations, elapsed, temperature)
+    for k, v in zip(HISTORY_KEYS, row):
+        history[k].append(v)
+    for k, v in extra.items():
+        history[k].append(v)
+    return neg_elbo
+
+
+def progress_line(step, steps, neg_elbo, entropy, temperature, evaluations, elapsed, rate):
+    return (f"step {step + 1:6d}/{steps}  -ELBO {neg_elbo:12.4f}  entropy {entropy:9.3f}  "
+            f"T {temperature:7.3g}  evals {evaluations:9d}  {elapsed:7.1f} s  {rate:7.1f} steps/s")
+
+
 def _validate(target, mixture, steps, samples, uniform_fraction):
     if not isinstance(steps, (int, np.integer)) or steps < 0:
         raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
@@ -167,23 +195,18 @@ def fit(target, mixture, *, steps=1000, samples=20, lr=None, seed=0, uniform_fra
         try:
             value, grads, info = neg_elbo_and_grad(mixture, target, samples, rng=rng)
             frozen = ("logits",) if step < uniform_steps or K == 1 else ()
-            decay = lr_final + (1 - lr_final) * 0.5 * (1 + np.cos(np.pi * step / max(steps, 1)))
-            opt.step(mixture.params, grads, lr_scale=decay * settings.get("lr_scale", 1.0), frozen=frozen)
+            lr_scale = cosine_decay(step, steps, lr_final) * settings.get("lr_scale", 1.0)
+            opt.step(mixture.params, grads, lr_scale=lr_scale, frozen=frozen)
             mixture.check_params_finite()
         except (NonFiniteError, np.linalg.LinAlgError) as exc:
             mixture.set_params(good)
-            where = "" if isinstance(exc, NonFiniteError) else "a mixture factor became singular: "
-            stopped = f"stopped at step {step}: {where}{exc}; the parameters of step {step - 1} are kept"
+            stopped = stop_message(step, exc)
             print(f"pinvi fit: {stopped}", file=out)
             break
         evaluations += info["evaluations"]
         temperature = getattr(target, "temperature", 1.0)
-        # −ELBO against the untempered target: log p̃ = T · (tempered log p̃)
-        neg_elbo = -info["entropy"] - temperature * info["expected_log_p"]
         elapsed = time.perf_counter() - t0
-        for k, v in zip(HISTORY_KEYS, (step, neg_elbo, info["entropy"], temperature * info["expected_log_p"],
-                                       evaluations, elapsed, temperature)):
-            history[k].append(v)
+        neg_elbo = record_step(history, step, info, evaluations, elapsed, temperature)
         if reseed_every and step >= uniform_steps and (step + 1) % reseed_every == 0 and step + 1 < steps:
             _reseed(mixture, opt, info, reseed_threshold, rng)
         if callback is not None:
@@ -191,8 +214,7 @@ def fit(target, mixture, *, steps=1000, samples=20, lr=None, seed=0, uniform_fra
         if progress and (time.perf_counter() - last_print >= progress_every or step + 1 == steps):
             last_print = time.perf_counter()
             rate = (step + 1 - start) / max(elapsed - seconds_before, 1e-9)
-            print(f"step {step + 1:6d}/{steps}  -ELBO {neg_elbo:12.4f}  entropy {info['entropy']:9.3f}  "
-                  f"T {temperature:7.3g}  evals {evaluations:9d}  {elapsed:7.1f} s  {rate:7.1f} steps/s",
+            print(progress_line(step, steps, neg_elbo, info["entropy"], temperature, evaluations, elapsed, rate),
                   file=out, flush=True)
         if checkpoint is not None and (step + 1) % checkpoint_every == 0:
             _save_checkpoint(checkpoint, mixture, opt, rng, history, step + 1, evaluations, elapsed)

@@ -115,6 +115,25 @@ class ParameterStore:
         new.metadata = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.metadata.items()}
         return new
 
+    def _write(self, path, fields, metadata):
+        """np.savez the family's `fields` plus self.metadata updated by `metadata` (checked keys)."""
+        meta = dict(self.metadata)
+        meta.update(_check_metadata(metadata))
+        fields = dict(fields)
+        for key, value in meta.items():
+            fields[key] = np.asarray(value)
+        np.savez(path, **fields)
+
+    @staticmethod
+    def _read_metadata(data):
+        """The metadata entries (problem str, seed int, q_ref array) of a loaded file's fields."""
+        meta = {}
+        for key in _METADATA_KEYS:
+            if key in data:
+                v = data[key]
+                meta[key] = str(v) if key == "problem" else int(v) if key == "seed" else v
+        return meta
+
     def check_params_finite(self):
         """Raise NonFiniteError naming the mixture parameter that holds a NaN or an infinity."""
         for key, value in self._params.items():
@@ -423,16 +442,12 @@ class Mixture(ParameterStore):
         means (K, D), chol (K, D, D) [+ kappa (K, D−1), bend_axis (K, D) for bananas]
         [+ covariance_type = 'diag' for diagonal mixtures] [+ problem, seed, q_ref from metadata].
         `metadata` entries are merged over `self.metadata`."""
-        meta = dict(self.metadata)
-        meta.update(_check_metadata(metadata))
         fields = {"family": np.array(self.family), "weights": self.weights, "means": self.means.copy(),
                   "chol": self.chol}
         fields.update(self._family_fields())
         if self.covariance_type == "diag":
             fields["covariance_type"] = np.array("diag")
-        for key, value in meta.items():
-            fields[key] = np.asarray(value)
-        np.savez(path, **fields)
+        self._write(path, fields, metadata)
 
     @classmethod
     def load(cls, path):
@@ -448,11 +463,7 @@ class Mixture(ParameterStore):
         target_cls = FAMILIES[family]
         if cls is not Mixture and cls is not target_cls:
             raise ValueError(f"{path} holds a {family} mixture, not a {cls.family} one")
-        meta = {}
-        for key in _METADATA_KEYS:
-            if key in data:
-                v = data[key]
-                meta[key] = str(v) if key == "problem" else int(v) if key == "seed" else v
+        meta = cls._read_metadata(data)
         cov = str(data["covariance_type"]) if "covariance_type" in data else "full"
         kwargs = {k: data[k] for k in target_cls._file_fields}
         return target_cls(means=data["means"], chol=data["chol"], weights=data["weights"],

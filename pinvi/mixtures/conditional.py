@@ -458,14 +458,10 @@ class ConditionalGaussianMixture(ParameterStore):
     # ------------------------------------------------------------------ files
     def save(self, path, metadata=None):
         """Write an .npz file (see the module docstring for its fields); `metadata` merges over self.metadata."""
-        meta = dict(self.metadata)
-        meta.update(_check_metadata(metadata))
         fields = {"family": np.array(self.family), "gate": np.array(self.gate), "W": self.W, "c": self.c,
                   "chol": self.chol, "y_shift": self.y_shift.copy(), "y_scale": self.y_scale.copy()}
         fields.update(self.raw_gate_parameters())
-        for key, value in meta.items():
-            fields[key] = np.asarray(value)
-        np.savez(path, **fields)
+        self._write(path, fields, metadata)
 
     @classmethod
     def load(cls, path):
@@ -485,11 +481,7 @@ class ConditionalGaussianMixture(ParameterStore):
         for k in keys:
             if k not in data:
                 raise ValueError(f"{path} lacks the field {k!r} of {gate} gates")
-        meta = {}
-        for key in ("problem", "seed", "q_ref"):
-            if key in data:
-                v = data[key]
-                meta[key] = str(v) if key == "problem" else int(v) if key == "seed" else v
+        meta = cls._read_metadata(data)
         return cls(data["c"], W=data["W"], chol=data["chol"], gate=gate, y_shift=data["y_shift"],
                    y_scale=data["y_scale"], metadata=meta, **{k: data[k] for k in keys})
 

@@ -26,6 +26,16 @@ def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
+def settings(args, quick, full):
+    """The study's settings: `quick` or `full`, overridden by every command-line option of the same name
+    that was given."""
+    cfg = dict(quick if args.quick else full)
+    for k in cfg:
+        if getattr(args, k, None) is not None:
+            cfg[k] = getattr(args, k)
+    return cfg
+
+
 def out_dir(path):
     p = Path(path)
     p.mkdir(parents=True, exist_ok=True)

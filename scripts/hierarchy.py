@@ -123,11 +123,7 @@ def main(argv=None):
     from pinvi.mixtures import GaussianMixture
     from pinvi.seeding import seed_mixture
 
-    cfg = dict(QUICK if args.quick else FULL)
-    for k, a in (("components", "components"), ("steps", "steps"), ("samples", "samples"),
-                 ("eval_samples", "eval_samples"), ("lr", "lr")):
-        if getattr(args, a) is not None:
-            cfg[k] = getattr(args, a)
+    cfg = C.settings(args, QUICK, FULL)
     K = cfg["components"]
     out = C.out_dir(args.out)
     total = C.Timer()

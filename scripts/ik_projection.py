@@ -120,10 +120,7 @@ def main(argv=None):
     args = parser().parse_args(argv)
     from pinvi.problems import make_problem, radius
 
-    cfg = dict(QUICK if args.quick else FULL)
-    for k in ("components", "steps", "samples"):
-        if getattr(args, k) is not None:
-            cfg[k] = getattr(args, k)
+    cfg = C.settings(args, QUICK, FULL)
     out = C.out_dir(args.out)
     total = C.Timer()
     ikp = make_problem("ik_projection")

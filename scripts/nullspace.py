@@ -125,10 +125,7 @@ def figure(path, runs, n_draw=30):
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser().parse_args(argv)
-    cfg = dict(QUICK if args.quick else FULL)
-    for k in ("components", "steps", "samples"):
-        if getattr(args, k) is not None:
-            cfg[k] = getattr(args, k)
+    cfg = C.settings(args, QUICK, FULL)
     out = C.out_dir(args.out)
     total = C.Timer()
     runs = {key: run_case(key, cfg, args) for key in CASES}

@@ -130,10 +130,7 @@ def main(argv=None):
     args = parser().parse_args(argv)
     from pinvi.problems import make_problem
 
-    cfg = dict(QUICK if args.quick else FULL)
-    for k in ("components", "steps", "samples", "eval_samples"):
-        if getattr(args, k) is not None:
-            cfg[k] = getattr(args, k)
+    cfg = C.settings(args, QUICK, FULL)
     out = C.out_dir(args.out)
     total = C.Timer()
     p_obs = make_problem("obstacles")

@@ -175,8 +175,27 @@ class FixedTask:
     def evaluations(self):
         return getattr(self.target, "evaluations", 0)
 
+    @evaluations.setter
+    def evaluations(self, value):
+        self.target.evaluations = value
+
+    @property
+    def robot(self):
+        return self.target.robot
+
+    @property
+    def terms(self):
+        return self.target.terms
+
+    def prepare(self, n):
+        """Bind y for a batch of n rows, for code that calls the terms' experts directly (`pinvi.seeding`)."""
+        self.target.bind(np.repeat(self.y, int(n), axis=0))
+
     def log_prob(self, X):
         return self.target.log_prob(X, y=self.y)
+
+    def evaluate_terms(self, X, grad=True):
+        return self.target.evaluate_terms(X, grad=grad, y=self.y)
 
     def log_prob_and_grad(self, X):
         return self.target.log_prob_and_grad(X, y=self.y)

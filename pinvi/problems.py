@@ -157,13 +157,29 @@ def talos34_terms(r, gripper=TALOS_GRIPPER, sole_std=0.01, rot_std=0.05, gripper
     return terms, checks
 
 
+# where `pinvi.seeding.seed_mixture` starts on Talos: base x, y ±0.1 m, z from −0.6 to +0.05 m (squat to
+# straight legs), rotations ±0.3 rad; a weak pull (prior_scale 1.0) on the leg joints, whose null space given
+# the feet is the base pose, so that the projection lets them follow; 0.3 elsewhere
+TALOS_BASE_START = (np.array([-0.1, -0.1, -0.6, -0.3, -0.3, -0.3]), np.array([0.1, 0.1, 0.05, 0.3, 0.3, 0.3]))
+
+
+def talos_seeding(robot, lower, upper):
+    """Keyword arguments of `pinvi.seeding.seed_mixture` for the Talos problems: start_box, prior_scale."""
+    lo, hi = np.array(lower, float), np.array(upper, float)
+    lo[:6], hi[:6] = TALOS_BASE_START
+    ps = np.full(robot.nv, 0.3)
+    ps[[robot.tangent_index(n) for n in robot.tangent_names if n.startswith("leg_")]] = 1.0
+    return {"start_box": (lo, hi), "prior_scale": ps}
+
+
 def talos34():
     r = load_robot("talos")
     terms, checks = talos34_terms(r)
     lo, hi = _talos_box(r)
     return Problem("talos34", r, Target(r, terms, name="talos34"), lo, hi, checks,
                    "Talos, left gripper at (0.1, 0.5, 1.0), feet on their targets, CoM in the support polygon",
-                   {"right_arm": [r.tangent_index(f"arm_right_{i}_joint") for i in range(1, 8)]})
+                   {"right_arm": [r.tangent_index(f"arm_right_{i}_joint") for i in range(1, 8)],
+                    "seeding": talos_seeding(r, lo, hi)})
 
 
 BIMANUAL_TARGETS = {"compatible": (np.array([-1.5, 1.5]), np.array([1.5, 1.5])),

@@ -26,8 +26,8 @@ from pinvi.conditional import BoxSampler, FixedTask
 from pinvi.errors import check_finite
 from pinvi.experts import Gaussian, log_ndtr_and_ratio
 from pinvi.experts.base import Expert, Param, positive
-from pinvi.problems import (CDF_MARGIN, LEFT_SOLE, RIGHT_SOLE, SUPPORT, TALOS_GRIPPER, _soft_box, _talos_box,
-                            radius, talos34_terms)
+from pinvi.problems import (CDF_MARGIN, Problem, LEFT_SOLE, RIGHT_SOLE, SUPPORT, TALOS_GRIPPER, _soft_box, _talos_box,
+                            radius, talos34_terms, talos_seeding)
 from pinvi.robots import load_robot
 from pinvi.target import Target, Term
 from pinvi.transformations.frames import FramePosition
@@ -222,6 +222,18 @@ class ConditionalProblem:
         """p̃(· | y) as an unconditional target (`pinvi.conditional.FixedTask`)."""
         return FixedTask(self.target, y)
 
+    def fixed(self, y):
+        """The problem at one task parameter y as an unconditional `pinvi.problems.Problem` (target `at(y)`,
+        checks on u alone), e.g. for `pinvi.seeding.seed_mixture` and the per-target reference fits."""
+        target = self.at(y)
+        Y = target.y
+
+        def bound(check):
+            return lambda u: check(u, np.repeat(Y, len(u), axis=0))
+        return Problem(f"{self.name}@y", self.robot, target, self.lower, self.upper,
+                       {k: bound(c) for k, c in self.checks.items()}, f"{self.description}, at y = {Y[0].tolist()}",
+                       dict(self.info))
+
 
 def panda7c(std=0.01):
     r = load_robot("panda")
@@ -257,7 +269,8 @@ def talos34c():
                               lambda Y: np.asarray(Y, float),
                               f"Talos, left gripper at y ~ U({lo.tolist()}, {hi.tolist()}) (σ 0.02), feet on their "
                               "targets, CoM in the support polygon", ("x", "y", "z"),
-                              {"right_arm": [r.tangent_index(f"arm_right_{i}_joint") for i in range(1, 8)]})
+                              {"right_arm": [r.tangent_index(f"arm_right_{i}_joint") for i in range(1, 8)],
+                               "seeding": talos_seeding(r, xlo, xhi)})
 
 
 def _rotation_check(std):
@@ -305,7 +318,7 @@ def talos34f(sole_std=0.01, rot_std=0.05, balance_std=0.01):
                               f"Talos, left sole target moved by (dx, dy, dyaw) ~ U({lo.tolist()}, {hi.tolist()}), "
                               "support polygon the hull of both target soles, left gripper at (0.1, 0.5, 1.0)",
                               ("dx", "dy", "dyaw"),
-                              {"support_at_zero": SUPPORT})
+                              {"support_at_zero": SUPPORT, "seeding": talos_seeding(r, xlo, xhi)})
 
 
 PROBLEMS = {"panda7c": panda7c, "talos34c": talos34c, "talos34f": talos34f}

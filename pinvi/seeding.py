@@ -96,6 +96,7 @@ class TermJacobians:
 
     def gauss_newton(self, target, names=None):
         """H = Σ_m J_mᵀ C_m J_m over the target's terms (or those in `names`): (N, nv, nv)."""
+        _prepare(target, len(self))
         H = 0.0
         for t in target.terms:
             if names is not None and t.name not in names:
@@ -105,14 +106,25 @@ class TermJacobians:
         return H
 
 
+def _prepare(target, n):
+    """Targets whose experts take per-sample task parameters (`pinvi.conditional.FixedTask`) bind them for a
+    batch of n rows before their experts are called directly."""
+    prepare = getattr(target, "prepare", None)
+    if prepare is not None:
+        prepare(n)
+
+
 def term_jacobians(target, X):
     """Every term of a `pinvi.target.Target` with its full chart Jacobian at X (N, nv): a `TermJacobians`.
 
     The kinematics are computed once per group of terms (x itself, and each IK projection a term is
-    evaluated at), as in the target. Costs N evaluations (added to `target.evaluations` too).
+    evaluated at), as in the target. Costs N evaluations (added to `target.evaluations` too). A target at a
+    fixed task parameter (`pinvi.conditional.FixedTask`: robot, terms and a `prepare(n)` that binds the task
+    parameter for n rows) works too.
     """
     robot = target.robot
     X = np.asarray(X, dtype=float)
+    _prepare(target, len(X))
     Q = robot.to_q(X)
     tangent = Tangent(*robot.chart_jacobian_block(X))
     groups = {}

@@ -7,9 +7,9 @@ wall-clock — the paper's fig:talosvariationalvssampling001 and the benchmark's
     python scripts/talos.py --seeds 0 --budgets short --timed   # strict wall-clock budgets (not reproducible)
 
 Methods (all on make_problem("talos34"): the same target, value and analytic gradient):
-* vi-T<T>    — `pinvi.seeding.seed_mixture` (2K Sobol starts with the base height over [−0.6, 0.05] m, so
-               that the legs range from straight to a deep squat; 10 Levenberg–Marquardt steps with a weak
-               pull towards the start (prior_scale 1.0 on the legs, 0.3 elsewhere); Laplace / Gauss–Newton
+* vi-T<T>    — `pinvi.seeding.seed_mixture` (2K Sobol starts, problem.info["seeding"]: base height over
+               [−0.6, 0.05] m, so that the legs range from straight to a deep squat; 10 Levenberg–Marquardt
+               steps with a weak pull towards the start (prior_scale 1.0 on the legs, 0.3 elsewhere); Laplace / Gauss–Newton
                covariances at cov_scale 0.25, cov_factor 0.5), then `pinvi.seeding.refine` (whitened VI,
                S = 10 samples per component, Adam 0.05 on the factors, cosine decay, target tempered at T:
                maximises E_q log p̃ + T·H(q); one run per --temperatures value, default 0.3 and 0.5). All
@@ -45,9 +45,6 @@ import numpy as np
 
 REFERENCE = {"success": 0.949, "spread": 0.660, "spread_right_arm": 0.885, "expected_log_p": 59.92}
 GMMVI = {"success": 0.68, "spread": 0.44, "neg_elbo": -27.5}
-# talos34 base start box for the seeds: x, y ±0.1 m, z from −0.6 to +0.05 m (squat to straight), rotations ±0.3
-BASE_LOWER = [-0.1, -0.1, -0.6, -0.3, -0.3, -0.3]
-BASE_UPPER = [0.1, 0.1, 0.05, 0.3, 0.3, 0.3]
 
 # budget name -> settings: VI refine steps; HMC (warm-up, draws) per variant; seconds for --timed
 BUDGETS = {
@@ -136,27 +133,12 @@ def _metrics(problem, X, info_right_arm):
     return row
 
 
-def prior_scale(problem):
-    """Pull towards the start per coordinate (fraction of the box width): weak (1.0) on the leg joints, whose
-    null space given the feet is the base pose, so that the projection lets them follow; 0.3 elsewhere."""
-    ps = np.full(problem.dim, 0.3)
-    ps[[problem.robot.tangent_index(n) for n in problem.robot.tangent_names if n.startswith("leg_")]] = 1.0
-    return ps
-
-
-def start_box(problem):
-    lo, hi = problem.lower.copy(), problem.upper.copy()
-    lo[:6], hi[:6] = BASE_LOWER, BASE_UPPER
-    return lo, hi
-
-
 def run_vi(problem, K, seed, budget, args, temperature):
     from pinvi import metrics
     from pinvi.seeding import refine, seed_mixture
 
     t0 = time.perf_counter()
-    q, ev = seed_mixture(problem, K, "gaussian", seed=seed, start_box=start_box(problem), iters=10,
-                         prior_scale=prior_scale(problem))
+    q, ev = seed_mixture(problem, K, "gaussian", seed=seed, iters=10, **problem.info["seeding"])
     seed_seconds = time.perf_counter() - t0
     remaining = max(0.0, budget["seconds"] - seed_seconds) if args.timed else None
     r = refine(problem.target, q, budget["vi_steps"] if not args.timed else 10 ** 6, samples=args.samples,
@@ -197,8 +179,8 @@ def run_hmc(problem, variant, K, seed, budget, args, seconds=None):
     ev0 = 0
     note = ""
     if cfg["start"] == "seeds":
-        qs, ev0 = seed_mixture(problem, C, "gaussian", seed=seed, start_box=start_box(problem), iters=10,
-                               prior_scale=prior_scale(problem))
+        qs, ev0 = seed_mixture(problem, C, "gaussian", seed=seed, iters=10,
+                               **problem.info["seeding"])
         x0 = qs.means
         note = f"seeded ({ev0} evals) "
     else:

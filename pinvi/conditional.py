@@ -51,6 +51,8 @@ from pinvi.mixtures.conditional import (ConditionalGaussianMixture, _log_softmax
 
 DEFAULT_LR = {"logits": 0.05, "gate_A": 0.05, "gate_means": 0.05, "gate_chol_raw": 0.05,
               "W": 0.05, "c": 0.05, "chol_raw": 0.05}
+DEFAULT_LR_WHITENED = {"logits": 0.05, "gate_A": 0.05, "gate_means": 0.05, "gate_chol_raw": 0.05,
+                       "W": 0.02, "c": 0.02, "chol_raw": 0.02}
 
 
 # ------------------------------------------------------------------------------------------ task samplers
@@ -152,14 +154,20 @@ def draw_tasks(sampler, n, rng, dy=None):
 
 # ------------------------------------------------------------------------------------------ targets
 class FixedTask:
-    """p̃(x | y) at one fixed task parameter y, as an ordinary (unconditional) target."""
+    """p̃(x | y) at one fixed task parameter y (dy,), as an ordinary (unconditional) target; or, with rows
+    Y (N, dy), p̃(x_n | y_n) for batches of exactly N rows (one task per row: `pinvi.conditional_seeding`)."""
 
     def __init__(self, target, y):
         _check_task_target(target)
-        y = np.asarray(y, dtype=float).reshape(-1)
-        if y.shape != (int(target.task_dim),):
-            raise ValueError(f"y must have shape ({target.task_dim},), got {np.shape(y)}")
-        self.target, self.y = target, check_finite("y", y)[None]
+        dy = int(target.task_dim)
+        a = np.asarray(y, dtype=float)
+        if a.ndim == 2 and a.shape[1] == dy and a.shape[0] >= 1:
+            y = a
+        elif a.size == dy and a.ndim <= 1:
+            y = a.reshape(1, dy)
+        else:
+            raise ValueError(f"y must have shape ({dy},) (or (N, {dy}), one per row), got {np.shape(y)}")
+        self.target, self.y = target, check_finite("y", y)
         self.dim = int(target.dim)
         self.exact_gradient = bool(getattr(target, "exact_gradient", True))
 
@@ -189,7 +197,12 @@ class FixedTask:
 
     def prepare(self, n):
         """Bind y for a batch of n rows, for code that calls the terms' experts directly (`pinvi.seeding`)."""
-        self.target.bind(np.repeat(self.y, int(n), axis=0))
+        if len(self.y) == 1:
+            self.target.bind(np.repeat(self.y, int(n), axis=0))
+        elif int(n) == len(self.y):
+            self.target.bind(self.y)
+        else:
+            raise ValueError(f"this FixedTask has {len(self.y)} task rows, the batch has {n}")
 
     def log_prob(self, X):
         return self.target.log_prob(X, y=self.y)
@@ -423,11 +436,42 @@ def _repair_factors(model, opt, max_condition):
     return bad
 
 
+def _whitened_step(model, opt, grads, lr_scale, frozen):
+    """One Adam step on the components in coordinates whitened by their current factors L_k:
+    c_k = c_k + L_k m_k, W_k = W_k + L_k V_k, L_k ← L_k A_k (A_k lower-triangular, log-diagonal, A = I at
+    m = V = 0), so that a step moves a mean by about lr standard deviations of its own component and changes its
+    factor by about the fraction lr whatever its scale (plain steps on (c, W, L) move every entry by about lr in
+    absolute units: far too much across the thin directions of a robot's constraint manifold, far too little
+    along its null space). The gradient is chained by hand:
+        ∂/∂m_k = L_kᵀ ∂/∂c_k,   ∂/∂V_k = L_kᵀ ∂/∂W_k,   ∂/∂A_k = tril(L_kᵀ ∂/∂L_k) (at A = I);
+    the Adam moments live in these coordinates (same shapes as c, W, chol_raw: checkpoints are unchanged).
+    The gates' parameters take plain steps."""
+    p = model.params
+    L = model.chol
+    d = np.arange(model.dim)
+    LT = L.transpose(0, 2, 1)
+    gL = np.tril(grads["chol_raw"], -1)
+    gL[:, d, d] = grads["chol_raw"][:, d, d] / L[:, d, d]
+    w = {k: p[k] for k in model.gate_keys}
+    g = {k: grads[k] for k in model.gate_keys}
+    for key in ("c", "W", "chol_raw"):
+        w[key] = np.zeros_like(p[key])
+    g.update(c=np.einsum("kji,kj->ki", L, grads["c"]), W=LT @ grads["W"], chol_raw=np.tril(LT @ gL))
+    opt.step(w, g, lr_scale=lr_scale, frozen=frozen)
+    p["c"] += np.einsum("kij,kj->ki", L, w["c"])
+    p["W"] += L @ w["W"]
+    A = np.tril(w["chol_raw"], -1)
+    A[:, d, d] = np.exp(w["chol_raw"][:, d, d])
+    diag = p["chol_raw"][:, d, d] + w["chol_raw"][:, d, d]
+    p["chol_raw"][:] = np.tril(L @ A, -1)
+    p["chol_raw"][:, d, d] = diag
+
+
 def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, lr=None, seed=0,
                     gate_fraction=0.2, schedule=None, callback=None, lr_final=0.1, reseed_every=50,
                     reseed_threshold=1e-3, max_condition=1e8, time_budget=None, progress=True, progress_every=5.0,
                     checkpoint=None, checkpoint_every=200, resume=False, evaluations_offset=0, score=True,
-                    out=None):
+                    whitened=True, out=None):
     """Fit the conditional mixture `model` (updated in place) to the conditional target over p(y) = `sampler`;
     return a `pinvi.fit.FitResult` (history keys as `pinvi.fit`; −ELBO averaged over the step's tasks).
 
@@ -441,7 +485,9 @@ def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, l
     progress_every seconds to `out` (default stderr); checkpoint: .npz path written every checkpoint_every
     steps and at the end, resume=True continues from it; score: True / False (see `neg_elbo_and_grad`), or a
     fraction f in [0, 1]: the score term during the first f·steps, then the score-free ("sticking the landing")
-    gradient, whose variance vanishes near the optimum (the score term stabilises the early steps).
+    gradient, whose variance vanishes near the optimum (the score term stabilises the early steps);
+    whitened: component steps in coordinates whitened by their own factors (`_whitened_step`, default; its
+    step sizes are DEFAULT_LR_WHITENED) or plain Adam steps on (c, W, chol_raw) (DEFAULT_LR).
     """
     if not isinstance(steps, (int, np.integer)) or steps < 0:
         raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
@@ -455,7 +501,7 @@ def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, l
     _check_target(model, target)
     out = out or sys.stderr
     K = model.n_components
-    rates = dict(DEFAULT_LR)
+    rates = dict(DEFAULT_LR_WHITENED if whitened else DEFAULT_LR)
     rates.update(lr or {})
     unknown = [k for k in (lr or {}) if k not in DEFAULT_LR]
     if unknown:
@@ -482,7 +528,10 @@ def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, l
             value, grads, info = neg_elbo_and_grad(model, target, Y, samples, rng=rng, score=with_score)
             frozen = tuple(model.gate_keys) if step < gate_steps or K == 1 else ()
             lr_scale = cosine_decay(step, steps, lr_final) * settings.get("lr_scale", 1.0)
-            opt.step(model.params, grads, lr_scale=lr_scale, frozen=frozen)
+            if whitened:
+                _whitened_step(model, opt, grads, lr_scale, frozen)
+            else:
+                opt.step(model.params, grads, lr_scale=lr_scale, frozen=frozen)
             model.check_params_finite()
             repaired = 0 if max_condition is None else len(_repair_factors(model, opt, max_condition))
         except (NonFiniteError, np.linalg.LinAlgError) as exc:

@@ -9,7 +9,7 @@ import pinvi
 RANK = {
     "errors": 0, "lie": 0, "robot_files": 0, "robots": 1, "kinematics": 2, "transformations": 3, "experts": 3, "target": 4,
     "mixtures": 5, "elbo": 6, "adam": 6, "fit": 7, "initialise": 7, "seeding": 7, "strategies": 7,
-    "conditional": 8, "metrics": 8, "hmc": 8, "problems": 8, "problems_conditional": 9, "figures": 8, "cli": 10,
+    "conditional": 8, "conditional_seeding": 8, "metrics": 8, "hmc": 8, "problems": 8, "problems_conditional": 9, "figures": 8, "cli": 10,
 }
 
 

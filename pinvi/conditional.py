@@ -31,10 +31,13 @@ per row of X (`pinvi.target.Target` built with task_dim and bind). p(y) is any s
 
 `fit_conditional` is `pinvi.fit.fit` for this objective: gates frozen during a first phase, cosine step-size
 decay, schedule / callback, re-seeding of dead components, progress lines, history, checkpoints and resume
-(bit-identical continuation), a stop on a non-finite number keeping the last good parameters, a time budget;
-and one safeguard of its own: a component factor L_k whose condition number exceeds `max_condition` is reset to
-its diagonal (noisy steps on the off-diagonal entries otherwise make the triangle numerically singular; seen on
-the Talos problems).
+(bit-identical continuation), a stop on a non-finite number keeping the last good parameters, a time budget.
+Its component steps are whitened by default: taken in coordinates scaled by each component's own factor L_k
+(`_whitened_step`), so that one step size suits components whose widths differ by orders of magnitude, as on
+a robot's constraint manifold (plain Adam steps on (c, W, L) diverged on the Talos problems from a seeded
+start). One safeguard of its own: a component factor L_k whose condition number exceeds `max_condition` is
+reset to its diagonal (plain noisy steps on the off-diagonal entries can make the triangle numerically
+singular). A good start for robot problems: `pinvi.conditional_seeding.seed_conditional`.
 """
 
 import sys
@@ -436,35 +439,51 @@ def _repair_factors(model, opt, max_condition):
     return bad
 
 
+def whitened_grads(model, grads):
+    """The gradient `grads` (keys of `model.params`) in the components' whitened coordinates at (m, V, A) = (0,
+    0, I) (see `_whitened_step`): c → Lᵀ g_c, W → Lᵀ g_W, chol_raw → tril(Lᵀ ∂/∂L) (its diagonal the log-
+    diagonal of A); the gates' entries as they are."""
+    L = model.chol
+    d = np.arange(model.dim)
+    LT = L.transpose(0, 2, 1)
+    gL = np.tril(grads["chol_raw"], -1)
+    gL[:, d, d] = grads["chol_raw"][:, d, d] / L[:, d, d]
+    g = {k: grads[k] for k in model.gate_keys}
+    g.update(c=np.einsum("kji,kj->ki", L, grads["c"]), W=LT @ grads["W"], chol_raw=np.tril(LT @ gL))
+    return g
+
+
+def apply_whitened(model, delta):
+    """Move the components by whitened increments delta = {c: m (K, D), W: V (K, D, dy), chol_raw: a (K, D, D)}:
+    c_k += L_k m_k, W_k += L_k V_k, L_k ← L_k A_k with A_k = tril(a_k, −1) + diag(exp(diag a_k))."""
+    p = model.params
+    L = model.chol
+    d = np.arange(model.dim)
+    p["c"] += np.einsum("kij,kj->ki", L, delta["c"])
+    p["W"] += L @ delta["W"]
+    A = np.tril(delta["chol_raw"], -1)
+    A[:, d, d] = np.exp(delta["chol_raw"][:, d, d])
+    diag = p["chol_raw"][:, d, d] + delta["chol_raw"][:, d, d]
+    p["chol_raw"][:] = np.tril(L @ A, -1)
+    p["chol_raw"][:, d, d] = diag
+
+
 def _whitened_step(model, opt, grads, lr_scale, frozen):
     """One Adam step on the components in coordinates whitened by their current factors L_k:
     c_k = c_k + L_k m_k, W_k = W_k + L_k V_k, L_k ← L_k A_k (A_k lower-triangular, log-diagonal, A = I at
     m = V = 0), so that a step moves a mean by about lr standard deviations of its own component and changes its
     factor by about the fraction lr whatever its scale (plain steps on (c, W, L) move every entry by about lr in
     absolute units: far too much across the thin directions of a robot's constraint manifold, far too little
-    along its null space). The gradient is chained by hand:
+    along its null space). The gradient is chained by hand (`whitened_grads`):
         ∂/∂m_k = L_kᵀ ∂/∂c_k,   ∂/∂V_k = L_kᵀ ∂/∂W_k,   ∂/∂A_k = tril(L_kᵀ ∂/∂L_k) (at A = I);
     the Adam moments live in these coordinates (same shapes as c, W, chol_raw: checkpoints are unchanged).
     The gates' parameters take plain steps."""
     p = model.params
-    L = model.chol
-    d = np.arange(model.dim)
-    LT = L.transpose(0, 2, 1)
-    gL = np.tril(grads["chol_raw"], -1)
-    gL[:, d, d] = grads["chol_raw"][:, d, d] / L[:, d, d]
     w = {k: p[k] for k in model.gate_keys}
-    g = {k: grads[k] for k in model.gate_keys}
     for key in ("c", "W", "chol_raw"):
         w[key] = np.zeros_like(p[key])
-    g.update(c=np.einsum("kji,kj->ki", L, grads["c"]), W=LT @ grads["W"], chol_raw=np.tril(LT @ gL))
-    opt.step(w, g, lr_scale=lr_scale, frozen=frozen)
-    p["c"] += np.einsum("kij,kj->ki", L, w["c"])
-    p["W"] += L @ w["W"]
-    A = np.tril(w["chol_raw"], -1)
-    A[:, d, d] = np.exp(w["chol_raw"][:, d, d])
-    diag = p["chol_raw"][:, d, d] + w["chol_raw"][:, d, d]
-    p["chol_raw"][:] = np.tril(L @ A, -1)
-    p["chol_raw"][:, d, d] = diag
+    opt.step(w, whitened_grads(model, grads), lr_scale=lr_scale, frozen=frozen)
+    apply_whitened(model, w)
 
 
 def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, lr=None, seed=0,

@@ -351,14 +351,16 @@ def write_tables(summaries, out, argv):
              "Held-out targets: drawn from p(y) with a separate random stream, never used in training. Per target, "
              "1000 samples of q(· | y) for the success rate, the gripper error and the spread (mean per-coordinate "
              "std of the successful samples); −ELBO from fresh samples. Reference: a Gaussian mixture with the same K "
-             "fitted to that single target.", "",
-             "| problem | K | steps | train evals | train s | success | gripper err (mm) | −ELBO median | spread | "
+             "fitted to that single target (`pinvi.seeding.seed_mixture`, then `refine`: whitened VI at T = 1; "
+             "steps and samples per component in summary.json). Training: `seed_conditional` start and whitened "
+             "steps (init seeded), or box start and plain Adam steps (init box).", "",
+             "| problem | init | K | steps | train evals | train s | success | gripper err (mm) | −ELBO median | spread | "
              "1000 samples (ms, median) | ref targets | ref −ELBO median | gap median (cond − ref) | ref success | "
              "ref err (mm) | ref spread | ref s per target |",
-             "|" + " --- |" * 17]
+             "|" + " --- |" * 18]
     for s in summaries:
         lines.append("| " + " | ".join(fmt(s.get(k)) for k in (
-            "problem", "K", "steps", "train_evaluations", "train_seconds", "success", "gripper_error_mm",
+            "problem", "init", "K", "steps", "train_evaluations", "train_seconds", "success", "gripper_error_mm",
             "neg_elbo_median", "spread", "sample_ms_median", "reference_targets", "ref_neg_elbo_median",
             "neg_elbo_gap_median", "ref_success", "ref_gripper_error_mm", "ref_spread", "ref_seconds_per_target")) + " |")
     lines += ["", "Files per problem: model.npz, history.csv, heldout.csv, summary.json, figure.png (samples for three "

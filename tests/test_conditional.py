@@ -271,6 +271,63 @@ def test_objective_gradient_matches_finite_differences(gate, score):
     assert np.isclose(v, np.mean(np.sum(m.gates(Y) * d, 1)))
 
 
+@pytest.mark.parametrize("gate", GATES)
+def test_whitened_gradient_is_the_chain_rule_of_the_whitened_coordinates(gate):
+    """whitened_grads = ∂L̂/∂(m, V, a) at 0 for c + L m, W + L V, L A(a) (apply_whitened), by central FD."""
+    from pinvi.conditional import apply_whitened, whitened_grads
+    rng = np.random.default_rng(11)
+    m = random_model(gate, rng)
+    t = CurvedTarget()
+    Y = rng.normal(size=(3, 2))
+    eta = draw_eta(m, 3, 4, rng)
+    _, grads, _ = neg_elbo_and_grad(m, t, Y, eta=eta)
+    g = whitened_grads(m, grads)
+    base = m.get_params()
+    for key in ("c", "W", "chol_raw"):
+        shape = base[key].shape
+        mask = np.tril(np.ones(shape[1:])) if key == "chol_raw" else np.ones(shape[1:])
+
+        def f(z):
+            m.set_params(base)
+            delta = {k: np.zeros_like(base[k]) for k in ("c", "W", "chol_raw")}
+            delta[key] = z.reshape(shape) * mask
+            apply_whitened(m, delta)
+            return neg_elbo_and_grad(m, t, Y, eta=eta)[0]
+        fd = central_jacobian(f, np.zeros(int(np.prod(shape))), eps=1e-6).reshape(shape) * mask
+        m.set_params(base)
+        err = np.max(np.abs(g[key] - fd))
+        assert err <= 1e-6 * max(1.0, np.max(np.abs(fd))), f"{gate} {key}: max error {err:.3e}"
+        assert np.max(np.abs(g[key])) > 1e-3                      # a real gradient, not zeros
+    for key in m.gate_keys:
+        assert g[key] is grads[key]
+
+
+def test_whitened_step_equals_a_plain_step_at_unit_factors_and_scales_with_the_factor():
+    """With L_k = I the whitened and the plain Adam steps coincide; with L_k = s·I the mean moves s times as far."""
+    from pinvi.adam import Adam
+    from pinvi.conditional import _whitened_step
+    rng = np.random.default_rng(2)
+    t = CurvedTarget()
+    Y = rng.normal(size=(3, 2))
+    moves = {}
+    for s in (1.0, 0.01):
+        base = ConditionalGaussianMixture(rng.normal(size=(2, 3)), W=rng.normal(size=(2, 3, 2)),
+                                          chol=np.broadcast_to(s * np.eye(3), (2, 3, 3)).copy())
+        eta = draw_eta(base, 3, 4, np.random.default_rng(0))
+        _, grads, _ = neg_elbo_and_grad(base, t, Y, eta=eta)
+        plain, white = base.copy(), base.copy()
+        Adam(lr=0.05).step(plain.params, grads)
+        _whitened_step(white, Adam(lr=0.05), grads, 1.0, ())
+        if s == 1.0:
+            for key in plain.params:
+                np.testing.assert_allclose(white.params[key], plain.params[key], atol=1e-12, err_msg=key)
+        moves[s] = (np.abs(white.params["c"] - base.params["c"]).max(),
+                    np.abs(plain.params["c"] - base.params["c"]).max())
+    # Adam's plain step moves c by ≈ lr whatever the scale; the whitened one by ≈ lr · s
+    assert moves[0.01][1] == pytest.approx(moves[1.0][1], rel=0.05)
+    assert moves[0.01][0] == pytest.approx(0.01 * moves[1.0][0], rel=0.05)
+
+
 def test_objective_with_one_task_is_the_unconditional_elbo():
     from pinvi.elbo import neg_elbo_and_grad as plain
     rng = np.random.default_rng(6)
@@ -542,7 +599,6 @@ def test_talos34f_support_hull_and_per_sample_targets(talos):
     assert out["balance"][0].shape == (3, 2)
 
 
-@pytest.mark.slow
 def test_experiment_script_quick_mode_writes_its_outputs(tmp_path):
     import importlib.util
     from pathlib import Path
@@ -556,6 +612,23 @@ def test_experiment_script_quick_mode_writes_its_outputs(tmp_path):
         assert (tmp_path / f).exists(), f
     m = ConditionalGaussianMixture.load(tmp_path / "panda7c" / "model.npz")
     assert m.metadata["problem"] == "panda7c" and m.n_components == 8
+    import csv
+    import json
+    summary = json.loads((tmp_path / "panda7c" / "summary.json").read_text())
+    assert summary["init"] == "seeded" and summary["reference_targets"] == 1
+    assert summary["success"] > 0.2                     # the seeded start already reaches some held-out targets
+    refs = (tmp_path / "panda7c" / "reference.csv").read_text()
+    # a second run reuses the cached reference fits (same targets and settings) and reports the same figures
+    err = io.StringIO()
+    import contextlib
+    with contextlib.redirect_stderr(err):
+        assert script.main(["--quick", "--problems", "panda7c", "--out", str(tmp_path), "--no-train"]) == 0
+    assert "1 reference fits read from" in err.getvalue()
+    assert (tmp_path / "panda7c" / "reference.csv").read_text() == refs
+    again = json.loads((tmp_path / "panda7c" / "summary.json").read_text())
+    assert again["ref_neg_elbo_median"] == summary["ref_neg_elbo_median"]
+    with open(tmp_path / "panda7c" / "heldout.csv") as f:
+        assert len(list(csv.DictReader(f))) == 3
 
 
 def test_generic_load_dispatches_conditional_files(tmp_path):

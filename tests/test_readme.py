@@ -15,4 +15,7 @@ def test_readme_python_examples_run(tmp_path, monkeypatch):
         exec(compile(code, "README.md", "exec"), env)
     assert env["log_p"].shape == (1000,) and env["grad"].shape == (1000, 7)
     assert env["X"].shape == (1000, 2) and (tmp_path / "line2d.npz").exists()
+    assert env["samples"].shape == (1000, 7) and env["result"].stopped is None
+    print("README conditional example: success", env["ok"].mean())
+    assert env["ok"].mean() > 0.25                       # the seeded, briefly trained q(x | y) reaches new targets
     assert set(env["per_expert"]) >= {"gripper", "balance"}

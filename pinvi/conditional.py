@@ -393,11 +393,13 @@ def initial_conditional(lower, upper, n_components, sampler, seed=0, scale=0.1, 
 
 
 # ------------------------------------------------------------------------------------------ the loop
-def _reseed(model, opt, info, threshold):
-    """Move components whose mean gate over the batch of tasks fell below threshold / K to the samples with the
-    largest log p̃ − log q (keeping the slopes and gates of the component that drew the sample)."""
+def _reseed(model, opt, info, threshold, Y_probe):
+    """Move components whose mean gate over the probe tasks Y_probe (many draws of p(y): gates only, no target
+    evaluation) fell below threshold / K to the samples with the largest log p̃ − log q (keeping the slopes and
+    gates of the component that drew the sample). The probe matters with local gates: over the few tasks of
+    one step, most components of a well-spread model have tiny gates without being dead."""
     K = model.n_components
-    mass = info["gates"].mean(0)
+    mass = model.gates(Y_probe).mean(0)
     dead = np.flatnonzero(mass < threshold / K)
     if len(dead) == 0 or len(dead) == K:
         return dead[:0]
@@ -498,7 +500,7 @@ def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, l
     step); lr: step sizes per parameter group (merged over DEFAULT_LR); seed: tasks, noise and re-seeding;
     gate_fraction: share of the steps with every gate parameter frozen; schedule(step, steps) -> dict with
     'temperature' and/or 'lr_scale'; callback(step, model, info); lr_final: cosine decay to this fraction;
-    reseed_every (0: never) / reseed_threshold: see `_reseed`; max_condition: after every step, a component
+    reseed_every (0: never) / reseed_threshold: see `_reseed` (its probe: 1024 draws of p(y)); max_condition: after every step, a component
     factor L_k with a larger condition number is reset to its diagonal (see `_repair_factors`; None: never; the
     history's 'repaired' column counts them); time_budget: seconds; progress lines every
     progress_every seconds to `out` (default stderr); checkpoint: .npz path written every checkpoint_every
@@ -563,7 +565,7 @@ def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, l
         elapsed = time.perf_counter() - t0
         neg_elbo = record_step(history, step, info, evaluations, elapsed, temperature, repaired=repaired)
         if reseed_every and step >= gate_steps and (step + 1) % reseed_every == 0 and step + 1 < steps:
-            _reseed(model, opt, info, reseed_threshold)
+            _reseed(model, opt, info, reseed_threshold, draw_tasks(sampler, 1024, rng, dy))
         if callback is not None:
             callback(step, model, info)
         if progress and (time.perf_counter() - last_print >= progress_every or step + 1 == steps):

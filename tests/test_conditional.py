@@ -422,6 +422,32 @@ def test_same_seed_same_result_gates_frozen_first_and_progress_lines():
     assert "step      5/5" in buf.getvalue() and "-ELBO" in buf.getvalue()
 
 
+def test_reseeding_judges_components_over_p_y_not_over_one_batch_of_tasks():
+    """Local gates: a component with no mass at this step's tasks but mass elsewhere in p(y) stays; a component
+    without mass anywhere is moved to a sample of the batch."""
+    from pinvi.adam import Adam
+    from pinvi.conditional import _reseed
+    t = CurvedTarget(dim=2, task_dim=1)
+    sampler = BoxSampler([-1.0], [1.0])
+    m = ConditionalGaussianMixture(np.array([[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]), task_dim=1,
+                                   gate_A=np.array([[-20.0], [0.0], [20.0]]), gate_b=np.zeros(3))
+    Y = np.full((4, 1), -1.0)                                  # this step's tasks: all where component 0 rules
+    _, grads, info = neg_elbo_and_grad(m, t, Y, n_samples=3, rng=np.random.default_rng(0))
+    assert info["gates"].mean(0)[2] < 1e-12                     # invisible in the batch ...
+    probe = sampler(1024, np.random.default_rng(1))
+    before = m.get_params()
+    assert len(_reseed(m, Adam(), info, 1e-3, probe)) == 0     # ... but alive over p(y): not moved
+    for key in before:
+        np.testing.assert_array_equal(m.params[key], before[key])
+    m.params["logits"][1] = -60.0                               # component 1: no mass anywhere
+    _, grads, info = neg_elbo_and_grad(m, t, Y, n_samples=3, rng=np.random.default_rng(0))
+    opt = Adam()
+    opt.step(m.params, grads)
+    moved = _reseed(m, opt, info, 1e-3, probe)
+    assert moved.tolist() == [1]
+    assert any(np.allclose(m.c[1] + m.W[1] @ Y[0], x) for x in info["X"])  # its mean now sits on a sample
+
+
 def test_resume_from_checkpoint_equals_uninterrupted_run(tmp_path):
     m_full, _ = _small_fit()
     ck = tmp_path / "ck.npz"

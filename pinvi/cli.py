@@ -2,9 +2,13 @@
 
     pinvi fit                                  # line2d, banana K = 20, EM start, into ./pinvi-out/line2d
     pinvi fit planar4 --family gaussian --components 50 --seed 1 --steps 3000 --out results/p4
+    pinvi fit talos34f --steps 2000            # a conditional problem: q(x | y) over its task parameters
     pinvi problems                             # the problem names
 
-Output folder: model.npz (the mixture, see README), metrics.json, history.csv, figure.png.
+Output folder: model.npz (the mixture, see README), metrics.json, history.csv, figure.png (unconditional
+problems). For a conditional problem (panda7c, talos34c, talos34f): `seed_conditional`, then `fit_conditional`
+(whitened steps); metrics.json holds the figures at 10 held-out task parameters (success, gripper error, −ELBO,
+ms for 1000 samples); `scripts/conditional.py` runs the full evaluation.
 Exit codes: 0 done, 2 bad arguments, 3 the fit stopped on a non-finite number (results still written).
 """
 
@@ -27,6 +31,13 @@ DEFAULTS = {
     "ik_projection": dict(family="gaussian", components=10, steps=1000, samples=100, init="em"),
     "hierarchy": dict(family="gaussian", components=20, steps=300, samples=20),
     "obstacles": dict(family="gaussian", components=10, steps=800, samples=20),
+}
+# conditional problems (scripts/conditional.py's settings): components, steps, tasks and samples per step, whitened
+# step size of the components
+CONDITIONAL_DEFAULTS = {
+    "panda7c": dict(components=50, steps=2000, tasks=8, samples=4, lr=0.02),
+    "talos34c": dict(components=50, steps=2000, tasks=8, samples=2, lr=0.01),
+    "talos34f": dict(components=50, steps=2000, tasks=8, samples=2, lr=0.01),
 }
 
 
@@ -87,8 +98,10 @@ def run_fit(args, out=None):
     from pinvi.initialise import initial_mixture
     from pinvi.problems import PROBLEMS, make_problem
 
+    if args.problem in CONDITIONAL_DEFAULTS:
+        return run_fit_conditional(args, out)
     if args.problem not in PROBLEMS:
-        raise UsageError(f"unknown problem {args.problem!r}; problems: {', '.join(PROBLEMS)}")
+        raise UsageError(f"unknown problem {args.problem!r}; problems: {', '.join(list(PROBLEMS) + list(CONDITIONAL_DEFAULTS))}")
     d = DEFAULTS[args.problem]
     family = args.family or d["family"]
     K = args.components or d["components"]
@@ -128,10 +141,68 @@ def run_fit(args, out=None):
     summary = ", ".join(f"{k} {report[k]:.4g}" for k in ("neg_elbo", "success_rate", "bc", "ovl") if k in report)
     print(f"done in {fit_seconds:.1f} s: {summary}; wrote model.npz, metrics.json, history.csv, figure.png "
           f"to {folder}", file=out)
+    return _exit_code(result, out)
+
+
+def _exit_code(result, out):
+    """0, or 3 when the fit stopped on a non-finite number (a time budget is a normal end)."""
     if result.stopped:
         print(f"pinvi fit: {result.stopped}", file=out)
-        return 3
+        return 0 if result.stopped.startswith("time budget") else 3
     return 0
+
+
+def run_fit_conditional(args, out):
+    from pinvi import metrics
+    from pinvi.conditional import fit_conditional
+    from pinvi.conditional_seeding import seed_conditional
+    from pinvi.problems_conditional import make_problem
+
+    if args.family not in (None, "gaussian") or args.init is not None:
+        raise UsageError("conditional problems take neither --family (always Gaussian components) nor --init "
+                         "(always seed_conditional)")
+    d = CONDITIONAL_DEFAULTS[args.problem]
+    K, steps = args.components or d["components"], args.steps or d["steps"]
+    samples = args.samples or d["samples"]
+    folder = _writable(args.out or os.path.join("pinvi-out", args.problem))
+    t0 = time.perf_counter()
+    problem = make_problem(args.problem)
+    model, init_evals = seed_conditional(problem, K, seed=args.seed, gate_width=0.6,
+                                         **problem.info.get("seeding", {}))
+    if not args.quiet:
+        print(f"pinvi fit {args.problem}: conditional K = {K}, {steps} steps, {d['tasks']} tasks x {samples} samples "
+              f"per component a step, seeded start ({init_evals} evaluations), seed {args.seed} -> {folder}", file=out)
+    lr = {"c": d["lr"], "W": d["lr"], "chol_raw": d["lr"]}
+    result = fit_conditional(problem.target, model, problem.sampler, steps=steps, tasks=d["tasks"], samples=samples,
+                             score=0.3, lr=lr, reseed_every=0, seed=args.seed, time_budget=args.time_budget,
+                             progress=not args.quiet, evaluations_offset=init_evals,
+                             checkpoint=folder / "checkpoint.npz", resume=args.resume, out=out)
+    fit_seconds = time.perf_counter() - t0
+    report = {"problem": args.problem, "family": "conditional_gaussian", "components": K, "seed": args.seed,
+              "init": "seeded", "steps": result.steps, "tasks_per_step": d["tasks"], "samples_per_component": samples,
+              "evaluations": result.evaluations, "fit_seconds": fit_seconds, "stopped": result.stopped}
+    rng = np.random.default_rng([args.seed, 2024])
+    Yh = problem.sampler(10, rng)
+    rows = []
+    for y in Yh:
+        t = time.perf_counter()
+        X = model.sample(y, 1000, rng)
+        ms = 1e3 * (time.perf_counter() - t)
+        ne = metrics.neg_elbo(model.at(y), problem.at(y), n=2000, rng=rng)
+        rows.append((problem.success(X, y)[0].mean(), problem.gripper_error(X, y).mean(), ne.value, ms))
+    success, err, neg, ms = (np.array(c) for c in zip(*rows))
+    report["heldout"] = {"targets": Yh.tolist(), "success": float(success.mean()),
+                         "gripper_error_mm": 1e3 * float(err.mean()), "neg_elbo_median": float(np.median(neg)),
+                         "sample_ms_median": float(np.median(ms))}
+    model.save(folder / "model.npz", metadata={"problem": args.problem, "seed": args.seed,
+                                              "q_ref": problem.robot.q_ref})
+    result.save_history(folder / "history.csv")
+    (folder / "metrics.json").write_text(json.dumps(report, indent=2, default=float))
+    h = report["heldout"]
+    print(f"done in {fit_seconds:.1f} s: at 10 held-out targets success {h['success']:.3g}, gripper error "
+          f"{h['gripper_error_mm']:.3g} mm, -ELBO median {h['neg_elbo_median']:.4g}; wrote model.npz, metrics.json, "
+          f"history.csv to {folder}", file=out)
+    return _exit_code(result, out)
 
 
 def main(argv=None):
@@ -139,7 +210,7 @@ def main(argv=None):
         args = parser().parse_args(argv)
         if args.command == "problems":
             from pinvi.problems import PROBLEMS
-            print("\n".join(PROBLEMS))
+            print("\n".join(list(PROBLEMS) + [f"{name} (conditional)" for name in CONDITIONAL_DEFAULTS]))
             return 0
         return run_fit(args)
     except UsageError as exc:

@@ -54,3 +54,31 @@ def test_console_command_is_installed():
     cmd = [exe] if exe else [sys.executable, "-m", "pinvi.cli"]
     res = subprocess.run(cmd + ["problems"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "talos34" in res.stdout.split()
+
+
+def test_time_budget_is_a_normal_end(tmp_path, capsys):
+    code = main(["fit", "line2d", "--steps", "100000", "-K", "2", "--samples", "5", "--time-budget", "0.5",
+                 "--init", "box", "--out", str(tmp_path), "--quiet"])
+    assert code == 0
+    assert "time budget of 0.5 s reached" in capsys.readouterr().err
+    assert json.loads((tmp_path / "metrics.json").read_text())["steps"] < 100000
+
+
+def test_fit_a_conditional_problem_writes_a_conditional_model_and_held_out_figures(tmp_path, capsys):
+    from pinvi.mixtures.conditional import ConditionalGaussianMixture
+    out = tmp_path / "c"
+    assert main(["fit", "panda7c", "--steps", "20", "-K", "4", "--samples", "1", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["family"] == "conditional_gaussian" and m["steps"] == 20 and m["init"] == "seeded"
+    h = m["heldout"]
+    assert len(h["targets"]) == 10 and 0.0 < h["success"] <= 1.0 and np.isfinite(h["neg_elbo_median"])
+    q = ConditionalGaussianMixture.load(out / "model.npz")
+    assert q.n_components == 4 and q.metadata["problem"] == "panda7c"
+    assert "held-out targets success" in capsys.readouterr().err
+    assert main(["fit", "panda7c", "--family", "banana", "--out", str(out)]) == 2
+    assert "conditional problems take neither" in capsys.readouterr().err
+
+
+def test_problems_lists_the_conditional_problems(capsys):
+    assert main(["problems"]) == 0
+    assert "talos34f (conditional)" in capsys.readouterr().out

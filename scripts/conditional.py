@@ -119,6 +119,8 @@ def reference_fit(problem, y, K, steps, samples, seed):
 def references(problem, Yh, n_ref, K, settings, args, folder, log):
     """Reference rows (one dict per held-out target, the first n_ref of Yh) from OUT/PROBLEM/reference.csv when
     it holds them for the same targets and settings; otherwise fitted (and the file written)."""
+    if n_ref == 0:
+        return []
     path, meta_path = folder / "reference.csv", folder / "reference.json"
     meta = {"K": K, "seed": args.seed, "steps": settings["ref_steps"], "samples": settings["ref_samples"],
             "lr_means": REF_LR_MEANS, "elbo_samples": args.elbo_samples or (1000 if args.quick else 10000)}

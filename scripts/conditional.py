@@ -34,7 +34,7 @@ from pinvi.problems_conditional import make_problem
 # conditional training: steps, tasks per step, samples per task and component, whitened step size on the
 # components; per-target reference fits (steps, samples). score: the score term for the first fraction of the
 # steps, then the score-free gradient (`fit_conditional`). Chosen on 5-10 held-out targets of seed 0 (see
-# results/conditional/results.md): whitened steps of 0.01 on talos (0.02 diverged late), 0.02 on panda.
+# results/conditional/comparison.md): whitened steps of 0.01 on talos, 0.02 on panda.
 FULL = {
     "panda7c": dict(steps=2000, tasks=8, samples=4, score=0.3, lr=0.02, ref_steps=1000, ref_samples=10),
     "talos34c": dict(steps=2000, tasks=8, samples=2, score=0.3, lr=0.01, ref_steps=1000, ref_samples=10),

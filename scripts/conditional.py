@@ -128,9 +128,12 @@ def references(problem, Yh, n_ref, K, settings, args, folder, log):
     if path.exists() and meta_path.exists() and json.loads(meta_path.read_text()) == meta:
         with open(path) as f:
             rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
-        same = [i for i, row in enumerate(rows[:n_ref])
-                if np.allclose([row[f"y_{k}"] for k in problem.task_names], Yh[i], atol=1e-12, rtol=0)]
-        rows = rows[:len(same)] if same == list(range(len(same))) else []
+        n_same = 0                                    # the prefix of rows fitted at these same targets
+        for row, y in zip(rows, Yh):
+            if not np.allclose([row[f"y_{k}"] for k in problem.task_names], y, atol=1e-12, rtol=0):
+                break
+            n_same += 1
+        rows = rows[:n_same]
     if len(rows) >= n_ref:
         print(f"   {n_ref} reference fits read from {path}", file=log, flush=True)
         return rows[:n_ref]

@@ -48,8 +48,8 @@ import numpy as np
 
 from pinvi.adam import Adam
 from pinvi.errors import NonFiniteError, check_finite
-from pinvi.fit import (HISTORY_KEYS, FitResult, _load_checkpoint, _save_checkpoint, cosine_decay,
-                       progress_line, record_step, stop_message)
+from pinvi.fit import (HISTORY_KEYS, FitResult, LoopOutput, _load_checkpoint, cosine_decay, record_step,
+                       stop_message)
 from pinvi.mixtures.conditional import (ConditionalGaussianMixture, _log_softmax_rows, _raw_grad)
 
 DEFAULT_LR = {"logits": 0.05, "gate_A": 0.05, "gate_means": 0.05, "gate_chol_raw": 0.05,
@@ -535,7 +535,8 @@ def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, l
         history, start, evaluations, seconds_before = _load_checkpoint(checkpoint, model, opt, rng)
     gate_steps = int(round(gate_fraction * steps))
     t0 = time.perf_counter() - seconds_before
-    last_print = time.perf_counter()
+    output = LoopOutput(steps, start, seconds_before, progress=progress, progress_every=progress_every, out=out,
+                        checkpoint=checkpoint, checkpoint_every=checkpoint_every, time_budget=time_budget)
     stopped, step, info = None, start, {}
     dy = model.task_dim
     for step in range(start, steps):
@@ -568,20 +569,13 @@ def fit_conditional(target, model, sampler, *, steps=1000, tasks=8, samples=4, l
             _reseed(model, opt, info, reseed_threshold, draw_tasks(sampler, 1024, rng, dy))
         if callback is not None:
             callback(step, model, info)
-        if progress and (time.perf_counter() - last_print >= progress_every or step + 1 == steps):
-            last_print = time.perf_counter()
-            rate = (step + 1 - start) / max(elapsed - seconds_before, 1e-9)
-            print(progress_line(step, steps, neg_elbo, info["entropy"], temperature, evaluations, elapsed, rate),
-                  file=out, flush=True)
-        if checkpoint is not None and (step + 1) % checkpoint_every == 0:
-            _save_checkpoint(checkpoint, model, opt, rng, history, step + 1, evaluations, elapsed)
-        if time_budget is not None and elapsed >= time_budget:
-            stopped = None if step + 1 == steps else f"time budget of {time_budget} s reached at step {step + 1}"
+        if output.end_step(step, neg_elbo, info["entropy"], temperature, evaluations, elapsed, model, opt, rng,
+                           history):
+            stopped = output.budget_message(step)
             step += 1
             break
     else:
         step = steps
     elapsed = time.perf_counter() - t0
-    if checkpoint is not None:
-        _save_checkpoint(checkpoint, model, opt, rng, history, step, evaluations, elapsed)
+    output.finish(step, model, opt, rng, history, evaluations, elapsed)
     return FitResult(model, history, opt, step, evaluations, elapsed, stopped, info)

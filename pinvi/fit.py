@@ -101,6 +101,40 @@ def progress_line(step, steps, neg_elbo, entropy, temperature, evaluations, elap
             f"T {temperature:7.3g}  evals {evaluations:9d}  {elapsed:7.1f} s  {rate:7.1f} steps/s")
 
 
+class LoopOutput:
+    """What a fit loop (`fit`, `pinvi.conditional.fit_conditional`) does after each step besides optimising:
+    a progress line every `progress_every` seconds (and at the last step) to `out`, a checkpoint every
+    `checkpoint_every` steps and at the end, and the wall-clock budget."""
+
+    def __init__(self, steps, start, seconds_before, *, progress, progress_every, out, checkpoint, checkpoint_every,
+                 time_budget):
+        self.steps, self.start, self.seconds_before = steps, start, seconds_before
+        self.progress, self.progress_every, self.out = progress, progress_every, out
+        self.checkpoint, self.checkpoint_every, self.time_budget = checkpoint, checkpoint_every, time_budget
+        self.last_print = time.perf_counter()
+
+    def end_step(self, step, neg_elbo, entropy, temperature, evaluations, elapsed, model, opt, rng, history):
+        """Progress line and checkpoint when due; True when the time budget is spent."""
+        now = time.perf_counter()
+        if self.progress and (now - self.last_print >= self.progress_every or step + 1 == self.steps):
+            self.last_print = now
+            rate = (step + 1 - self.start) / max(elapsed - self.seconds_before, 1e-9)
+            print(progress_line(step, self.steps, neg_elbo, entropy, temperature, evaluations, elapsed, rate),
+                  file=self.out, flush=True)
+        if self.checkpoint is not None and (step + 1) % self.checkpoint_every == 0:
+            _save_checkpoint(self.checkpoint, model, opt, rng, history, step + 1, evaluations, elapsed)
+        return self.time_budget is not None and elapsed >= self.time_budget
+
+    def budget_message(self, step):
+        """The `stopped` message when the budget ends the loop after `step` (None if that was the last step)."""
+        return None if step + 1 == self.steps else f"time budget of {self.time_budget} s reached at step {step + 1}"
+
+    def finish(self, steps_done, model, opt, rng, history, evaluations, elapsed):
+        """The final checkpoint."""
+        if self.checkpoint is not None:
+            _save_checkpoint(self.checkpoint, model, opt, rng, history, steps_done, evaluations, elapsed)
+
+
 def _validate(target, mixture, steps, samples, uniform_fraction):
     if not isinstance(steps, (int, np.integer)) or steps < 0:
         raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
@@ -184,7 +218,8 @@ def fit(target, mixture, *, steps=1000, samples=20, lr=None, seed=0, uniform_fra
         history, start, evaluations, seconds_before = _load_checkpoint(checkpoint, mixture, opt, rng)
     uniform_steps = int(round(uniform_fraction * steps))
     t0 = time.perf_counter() - seconds_before
-    last_print = time.perf_counter()
+    output = LoopOutput(steps, start, seconds_before, progress=progress, progress_every=progress_every, out=out,
+                        checkpoint=checkpoint, checkpoint_every=checkpoint_every, time_budget=time_budget)
     stopped, step = None, start
     info = {}
     for step in range(start, steps):
@@ -211,20 +246,13 @@ def fit(target, mixture, *, steps=1000, samples=20, lr=None, seed=0, uniform_fra
             _reseed(mixture, opt, info, reseed_threshold, rng)
         if callback is not None:
             callback(step, mixture, info)
-        if progress and (time.perf_counter() - last_print >= progress_every or step + 1 == steps):
-            last_print = time.perf_counter()
-            rate = (step + 1 - start) / max(elapsed - seconds_before, 1e-9)
-            print(progress_line(step, steps, neg_elbo, info["entropy"], temperature, evaluations, elapsed, rate),
-                  file=out, flush=True)
-        if checkpoint is not None and (step + 1) % checkpoint_every == 0:
-            _save_checkpoint(checkpoint, mixture, opt, rng, history, step + 1, evaluations, elapsed)
-        if time_budget is not None and elapsed >= time_budget:
-            stopped = None if step + 1 == steps else f"time budget of {time_budget} s reached at step {step + 1}"
+        if output.end_step(step, neg_elbo, info["entropy"], temperature, evaluations, elapsed, mixture, opt, rng,
+                           history):
+            stopped = output.budget_message(step)
             step += 1
             break
     else:
         step = steps
     elapsed = time.perf_counter() - t0
-    if checkpoint is not None:
-        _save_checkpoint(checkpoint, mixture, opt, rng, history, step, evaluations, elapsed)
+    output.finish(step, mixture, opt, rng, history, evaluations, elapsed)
     return FitResult(mixture, history, opt, step, evaluations, elapsed, stopped, info)

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from pinvi.adam import Adam
+from pinvi.elbo import checked_target_call
 from pinvi.errors import NonFiniteError, check_finite
 from pinvi.fit import (HISTORY_KEYS, FitResult, LoopOutput, _load_checkpoint, cosine_decay, record_step,
                        stop_message)
@@ -297,20 +298,9 @@ def neg_elbo_and_grad(model, target, Y, n_samples=None, rng=None, eta=None, scor
                                  f"{_components(bad, K, S)}); its parameters overflow")
         idx = np.repeat(np.arange(Ny), K * S)
 
-        t1 = time.perf_counter()
-        log_p, grad_p = target.log_prob_and_grad(X, y=Y[idx])
-        target_seconds = time.perf_counter() - t1
-        log_p = np.asarray(log_p, dtype=float)
-        grad_p = np.asarray(grad_p, dtype=float)
-        if log_p.shape != (M,) or grad_p.shape != (M, D):
-            raise ValueError(f"target.log_prob_and_grad returned shapes {log_p.shape}, {grad_p.shape} for a "
-                             f"batch of {M}; expected ({M},), ({M}, {D})")
-        bad = np.flatnonzero(~(np.isfinite(log_p) & np.all(np.isfinite(grad_p), axis=1)))
-        if bad.size:
-            what = "log_prob" if not np.all(np.isfinite(log_p[bad])) else "gradient"
-            raise NonFiniteError(
-                f"the target returned a non-finite {what} at {bad.size} of {M} samples, from components "
-                f"{_components(bad, K, S)} (first bad sample x = {X[bad[0]].tolist()}, y = {Y[idx[bad[0]]].tolist()})")
+        log_p, grad_p, target_seconds = checked_target_call(
+            target, X, lambda bad: f"components {_components(bad, K, S)} (first bad sample x = "
+                                   f"{X[bad[0]].tolist()}, y = {Y[idx[bad[0]]].tolist()})", y=Y[idx])
 
         wn = np.repeat((H / (Ny * S)).reshape(-1), S)                      # w_nks, (M,)
         log_q, grad_q, sums = model._density_pass(X, Yt, idx, logh, factors, wn=wn if score else None)

@@ -45,6 +45,27 @@ def draw_eta(mixture, n_samples, rng=None):
     return rng.standard_normal((mixture.n_components, int(n_samples), mixture.dim))
 
 
+def checked_target_call(target, X, where, **kwargs):
+    """(log p̃ (N,), ∇ log p̃ (N, D), seconds) at the samples X (N, D) from `target.log_prob_and_grad(X,
+    **kwargs)`, checked: ValueError on wrong shapes, NonFiniteError naming `where(bad rows)` on a non-finite
+    value or gradient."""
+    N, D = X.shape
+    t = time.perf_counter()
+    log_p, grad_p = target.log_prob_and_grad(X, **kwargs)
+    seconds = time.perf_counter() - t
+    log_p = np.asarray(log_p, dtype=float)
+    grad_p = np.asarray(grad_p, dtype=float)
+    if log_p.shape != (N,) or grad_p.shape != (N, D):
+        raise ValueError(f"target.log_prob_and_grad returned shapes {log_p.shape}, {grad_p.shape} "
+                         f"for a batch of {N}; expected ({N},), ({N}, {D})")
+    bad = np.flatnonzero(~(np.isfinite(log_p) & np.all(np.isfinite(grad_p), axis=1)))
+    if bad.size:
+        what = "log_prob" if not np.all(np.isfinite(log_p[bad])) else "gradient"
+        raise NonFiniteError(f"the target returned a non-finite {what} at {bad.size} of {N} samples, from "
+                             f"{where(bad)}")
+    return log_p, grad_p, seconds
+
+
 def neg_elbo_and_grad(mixture, target, n_samples=None, rng=None, eta=None, score=True):
     """The reparameterised estimate of −ELBO = E_q[log q − log p̃] and its exact gradient.
 
@@ -108,20 +129,9 @@ def neg_elbo_and_grad(mixture, target, n_samples=None, rng=None, eta=None, score
                                  f"(components {_component_list(bad, S)}); its parameters overflow")
 
         # --- target, once on all K·S samples
-        t1 = time.perf_counter()
-        log_p, grad_p = target.log_prob_and_grad(X)
-        target_seconds = time.perf_counter() - t1
-        log_p = np.asarray(log_p, dtype=float)
-        grad_p = np.asarray(grad_p, dtype=float)
-        if log_p.shape != (N,) or grad_p.shape != (N, D):
-            raise ValueError(f"target.log_prob_and_grad returned shapes {log_p.shape}, {grad_p.shape} "
-                             f"for a batch of {N}; expected ({N},), ({N}, {D})")
-        bad = np.flatnonzero(~(np.isfinite(log_p) & np.all(np.isfinite(grad_p), axis=1)))
-        if bad.size:
-            what = "log_prob" if not np.all(np.isfinite(log_p[bad])) else "gradient"
-            raise NonFiniteError(
-                f"the target returned a non-finite {what} at {bad.size} of {N} samples, from the samples "
-                f"of components {_component_list(bad, S)} (first bad sample x = {X[bad[0]].tolist()})")
+        log_p, grad_p, target_seconds = checked_target_call(
+            target, X, lambda bad: f"the samples of components {_component_list(bad, S)} (first bad sample x = "
+                                   f"{X[bad[0]].tolist()})")
 
         # --- log q, its x-gradient and its score sums, at every sample under every component
         lw = mixture.log_weights

@@ -32,15 +32,6 @@ DEFAULTS = {
     "hierarchy": dict(family="gaussian", components=20, steps=300, samples=20),
     "obstacles": dict(family="gaussian", components=10, steps=800, samples=20),
 }
-# conditional problems (scripts/conditional.py's settings): components, steps, tasks and samples per step, whitened
-# step size of the components
-CONDITIONAL_DEFAULTS = {
-    "panda7c": dict(components=50, steps=2000, tasks=8, samples=4, lr=0.02),
-    "talos34c": dict(components=50, steps=2000, tasks=8, samples=2, lr=0.01),
-    "talos34f": dict(components=50, steps=2000, tasks=8, samples=2, lr=0.01),
-}
-
-
 class UsageError(Exception):
     pass
 
@@ -98,10 +89,12 @@ def run_fit(args, out=None):
     from pinvi.initialise import initial_mixture
     from pinvi.problems import PROBLEMS, make_problem
 
-    if args.problem in CONDITIONAL_DEFAULTS:
+    from pinvi.problems_conditional import PROBLEMS as CONDITIONAL
+
+    if args.problem in CONDITIONAL:                 # training settings: problem.info["training"]
         return run_fit_conditional(args, out)
     if args.problem not in PROBLEMS:
-        raise UsageError(f"unknown problem {args.problem!r}; problems: {', '.join(list(PROBLEMS) + list(CONDITIONAL_DEFAULTS))}")
+        raise UsageError(f"unknown problem {args.problem!r}; problems: {', '.join([*PROBLEMS, *CONDITIONAL])}")
     d = DEFAULTS[args.problem]
     family = args.family or d["family"]
     K = args.components or d["components"]
@@ -161,20 +154,20 @@ def run_fit_conditional(args, out):
     if args.family not in (None, "gaussian") or args.init is not None:
         raise UsageError("conditional problems take neither --family (always Gaussian components) nor --init "
                          "(always seed_conditional)")
-    d = CONDITIONAL_DEFAULTS[args.problem]
-    K, steps = args.components or d["components"], args.steps or d["steps"]
-    samples = args.samples or d["samples"]
     folder = _writable(args.out or os.path.join("pinvi-out", args.problem))
     t0 = time.perf_counter()
     problem = make_problem(args.problem)
-    model, init_evals = seed_conditional(problem, K, seed=args.seed, gate_width=0.6,
+    d = problem.info["training"]
+    K, steps = args.components or d["components"], args.steps or d["steps"]
+    samples = args.samples or d["samples"]
+    model, init_evals = seed_conditional(problem, K, seed=args.seed, gate_width=d["gate_width"],
                                          **problem.info.get("seeding", {}))
     if not args.quiet:
         print(f"pinvi fit {args.problem}: conditional K = {K}, {steps} steps, {d['tasks']} tasks x {samples} samples "
               f"per component a step, seeded start ({init_evals} evaluations), seed {args.seed} -> {folder}", file=out)
     lr = {"c": d["lr"], "W": d["lr"], "chol_raw": d["lr"]}
     result = fit_conditional(problem.target, model, problem.sampler, steps=steps, tasks=d["tasks"], samples=samples,
-                             score=0.3, lr=lr, reseed_every=0, seed=args.seed, time_budget=args.time_budget,
+                             score=d["score"], lr=lr, reseed_every=0, seed=args.seed, time_budget=args.time_budget,
                              progress=not args.quiet, evaluations_offset=init_evals,
                              checkpoint=folder / "checkpoint.npz", resume=args.resume, out=out)
     fit_seconds = time.perf_counter() - t0
@@ -210,7 +203,8 @@ def main(argv=None):
         args = parser().parse_args(argv)
         if args.command == "problems":
             from pinvi.problems import PROBLEMS
-            print("\n".join(list(PROBLEMS) + [f"{name} (conditional)" for name in CONDITIONAL_DEFAULTS]))
+            from pinvi.problems_conditional import PROBLEMS as CONDITIONAL
+            print("\n".join([*PROBLEMS, *(f"{name} (conditional)" for name in CONDITIONAL)]))
             return 0
         return run_fit(args)
     except UsageError as exc:

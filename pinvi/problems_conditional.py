@@ -323,9 +323,21 @@ def talos34f(sole_std=0.01, rot_std=0.05, balance_std=0.01):
 
 PROBLEMS = {"panda7c": panda7c, "talos34c": talos34c, "talos34f": talos34f}
 
+# how to train q(x | y) on each problem (`problem.info["training"]`, read by `pinvi fit` and
+# scripts/conditional.py): K, steps, tasks per step, samples per task and component, the share of steps with the
+# score term, the whitened step size of the components (`fit_conditional`), the seeded gates' width
+# (`seed_conditional`). Chosen on 5-10 held-out targets of seed 0 (results/conditional/comparison.md).
+TRAINING = {
+    "panda7c": dict(components=50, steps=2000, tasks=8, samples=4, score=0.3, lr=0.02, gate_width=0.6),
+    "talos34c": dict(components=50, steps=2000, tasks=8, samples=2, score=0.3, lr=0.01, gate_width=0.6),
+    "talos34f": dict(components=50, steps=2000, tasks=8, samples=2, score=0.3, lr=0.01, gate_width=0.6),
+}
+
 
 def make_problem(name, **options):
-    """Build a conditional problem by name (see PROBLEMS)."""
+    """Build a conditional problem by name (see PROBLEMS); its training settings are in info["training"]."""
     if name not in PROBLEMS:
         raise KeyError(f"unknown conditional problem {name!r}; problems: {', '.join(PROBLEMS)}")
-    return PROBLEMS[name](**options)
+    problem = PROBLEMS[name](**options)
+    problem.info["training"] = dict(TRAINING[name])
+    return problem

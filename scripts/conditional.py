@@ -29,20 +29,14 @@ from pinvi import metrics
 from pinvi.conditional import fit_conditional, initial_conditional
 from pinvi.conditional_seeding import seed_conditional
 from pinvi.mixtures.conditional import ConditionalGaussianMixture
-from pinvi.problems_conditional import make_problem
+from pinvi.problems_conditional import TRAINING, make_problem
 
-# conditional training: steps, tasks per step, samples per task and component, whitened step size on the
-# components; per-target reference fits (steps, samples). score: the score term for the first fraction of the
-# steps, then the score-free gradient (`fit_conditional`). Chosen on 5-10 held-out targets of seed 0 (see
-# results/conditional/comparison.md): whitened steps of 0.01 on talos, 0.02 on panda.
-FULL = {
-    "panda7c": dict(steps=2000, tasks=8, samples=4, score=0.3, lr=0.02, ref_steps=1000, ref_samples=10),
-    "talos34c": dict(steps=2000, tasks=8, samples=2, score=0.3, lr=0.01, ref_steps=1000, ref_samples=10),
-    "talos34f": dict(steps=2000, tasks=8, samples=2, score=0.3, lr=0.01, ref_steps=1000, ref_samples=10),
-}
-GATE_WIDTH = 0.6                    # seeded gates: width in units of the task box's half-widths
+# training settings: `problem.info["training"]` (pinvi.problems_conditional.TRAINING); here the per-target
+# reference fits (steps, samples per component) and the CI-sized quick run
+FULL = {name: dict(TRAINING[name], ref_steps=1000, ref_samples=10) for name in TRAINING}
 REF_LR_MEANS = 0.03                 # refine's step size on the whitened means, for the reference fits
-QUICK = {name: dict(steps=40, tasks=2, samples=1, score=1.0, lr=0.01, ref_steps=30, ref_samples=2) for name in FULL}
+QUICK = {name: dict(FULL[name], components=8, steps=40, tasks=2, samples=1, score=1.0, lr=0.01, ref_steps=30,
+                   ref_samples=2) for name in FULL}
 
 
 def parser():
@@ -238,7 +232,7 @@ def run_problem(name, args, out, log):
     for key in ("steps", "tasks", "samples", "score", "lr", "ref_steps", "ref_samples"):
         if getattr(args, key) is not None:
             settings[key] = getattr(args, key)
-    K = args.components or (8 if args.quick else 50)
+    K = args.components or settings["components"]
     n_held = args.heldout or (3 if args.quick else 50)
     n_ref = n_held if args.reference is None and not args.quick else (args.reference if args.reference is not None
                                                                       else 1)
@@ -265,7 +259,7 @@ def run_problem(name, args, out, log):
     else:
         t0 = time.perf_counter()
         if args.init == "seeded":
-            model, ev0 = seed_conditional(problem, K, seed=args.seed, gate=args.gate, gate_width=GATE_WIDTH,
+            model, ev0 = seed_conditional(problem, K, seed=args.seed, gate=args.gate, gate_width=settings["gate_width"],
                                           **problem.info.get("seeding", {}))
             lr, reseed = {"c": settings["lr"], "W": settings["lr"], "chol_raw": settings["lr"]}, 0
         else:

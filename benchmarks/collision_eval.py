@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from pinvi.kinematics import Kinematics, Needs
-from pinvi.robots import load_robot
+from pinvi.robot.kinematics import Kinematics, Needs
+from pinvi.robot import load_robot
 from pinvi.transformations.collision import Box, Capsule, CollisionDistance, Sphere, robot_geometry
 
 

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from pinvi.mixtures.conditional import ConditionalGaussianMixture
+from pinvi.distributions.conditional import ConditionalGaussianMixture
 
 
 def random_model(K, D, dy, rng):

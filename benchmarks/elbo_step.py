@@ -15,10 +15,10 @@ import time
 
 import numpy as np
 
-from pinvi.adam import Adam
-from pinvi.elbo import neg_elbo_and_grad
-from pinvi.initialise import initial_mixture
-from pinvi.mixtures import BananaMixture, GaussianMixture
+from pinvi.inference.adam import Adam
+from pinvi.inference.objectives import neg_elbo_and_grad
+from pinvi.inference.starts import initial_mixture
+from pinvi.distributions import BananaMixture, GaussianMixture
 from pinvi.problems import make_problem
 
 

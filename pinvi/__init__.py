@@ -2,6 +2,25 @@
 
 The target is an unnormalised density p̃(x) = Π_m p_m(T_m(x)), a product of experts on transformations
 of the configuration x; it is approximated by a mixture q(x) = Σ_k π_k q_k(x) minimising E_q[log q − log p̃].
+
+    import pinvi
+    result = pinvi.solve(pinvi.make_problem("talos34"), seed=0)
+
+`solve` and `make_problem` are imported on first use (so that `import pinvi` stays light).
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+__all__ = ["solve", "make_problem", "load", "__version__"]
+
+
+def __getattr__(name):
+    if name == "solve":
+        from pinvi.inference.solve import solve
+        return solve
+    if name == "make_problem":
+        from pinvi.problems import make_problem
+        return make_problem
+    if name == "load":
+        from pinvi.distributions import load
+        return load
+    raise AttributeError(f"module 'pinvi' has no attribute {name!r}")

@@ -45,9 +45,14 @@ def history_panel(ax, history, x="evaluations", title="−ELBO"):
     ax.grid(alpha=0.3)
 
 
-def save(fig, path):
+def save(fig, path, dpi=120):
+    """Write the figure atomically (format from the file name's suffix, PNG by default) and close it."""
+    from pathlib import Path
+
+    from pinvi.files import atomic_write
+    fmt = Path(path).suffix.lstrip(".") or "png"
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt), suffix="." + fmt)
     plt.close(fig)
 
 

@@ -18,7 +18,7 @@ Task parameters: a target built with `task_dim` and `bind` is p̃(x | y); every 
 import numpy as np
 
 from pinvi.errors import NonFiniteError, check_batch
-from pinvi.kinematics import Kinematics, Needs
+from pinvi.robot.kinematics import Kinematics, Needs
 
 
 class Term:

@@ -95,8 +95,8 @@ def command_line(script, argv):
 
 def fit_mixture(target, mixture, *, steps, samples, seed, init_evaluations=0, init_seconds=0.0, label="",
                 verbose=False, **kw):
-    """pinvi.fit.fit with a progress line; returns (FitResult, seconds incl. initialisation, evaluations)."""
-    from pinvi.fit import fit
+    """pinvi.inference.loop.fit with a progress line; returns (FitResult, seconds incl. initialisation, evaluations)."""
+    from pinvi.inference.loop import fit
 
     log(f"[{label}] fit: K = {mixture.n_components} {mixture.family}, {steps} steps, S = {samples}")
     res = fit(target, mixture, steps=steps, samples=samples, seed=seed, evaluations_offset=init_evaluations,
@@ -140,7 +140,7 @@ def sample_report(problem, q, n, seed, chunk=2000):
 
 def initial_gaussians(means, scale):
     """A Gaussian mixture with the given means and isotropic Cholesky factors scale·I (scale scalar or (D,))."""
-    from pinvi.mixtures import GaussianMixture
+    from pinvi.distributions import GaussianMixture
 
     means = np.atleast_2d(np.asarray(means, float))
     K, D = means.shape

@@ -11,7 +11,7 @@ held-out targets); into OUT/: results.csv (one row per problem) and results.md (
 
 Metrics per held-out y (1000 samples of q(· | y) unless said): success rate (the benchmark's per-sample check),
 mean gripper position error, −ELBO at y (n fresh samples, ± standard error), spread (mean per-coordinate std of
-the successful samples, `pinvi.metrics.spread`), the time to draw 1000 samples for that new y; and for the first
+the successful samples, `pinvi.evaluation.metrics.spread`), the time to draw 1000 samples for that new y; and for the first
 --reference targets the same for a Gaussian mixture with the same K fitted to that single target.
 """
 
@@ -25,13 +25,13 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from pinvi import metrics
-from pinvi.conditional import fit_conditional, initial_conditional
-from pinvi.conditional_seeding import seed_conditional
-from pinvi.mixtures.conditional import ConditionalGaussianMixture
-from pinvi.problems_conditional import TRAINING, make_problem
+from pinvi.evaluation import metrics
+from pinvi.inference.conditional import fit_conditional, initial_conditional
+from pinvi.inference.conditional_seeding import seed_conditional
+from pinvi.distributions.conditional import ConditionalGaussianMixture
+from pinvi.problems.conditional import TRAINING, make_problem
 
-# training settings: `problem.info["training"]` (pinvi.problems_conditional.TRAINING); here the per-target
+# training settings: `problem.info["training"]` (pinvi.problems.conditional.TRAINING); here the per-target
 # reference fits (steps, samples per component) and the CI-sized quick run
 FULL = {name: dict(TRAINING[name], ref_steps=1000, ref_samples=10) for name in TRAINING}
 REF_LR_MEANS = 0.03                 # refine's step size on the whitened means, for the reference fits
@@ -51,7 +51,7 @@ def parser():
     ap.add_argument("--score", type=float, help="fraction of the steps with the score term (default per problem)")
     ap.add_argument("--gate", choices=["softmax", "gaussian"], default="softmax")
     ap.add_argument("--init", choices=["seeded", "box"], default="seeded",
-                    help="seeded: `pinvi.conditional_seeding` and whitened steps (default); box: Sobol offsets, "
+                    help="seeded: `pinvi.inference.conditional_seeding` and whitened steps (default); box: Sobol offsets, "
                          "zero slopes, uniform gates and plain Adam steps (the first version)")
     ap.add_argument("--lr", type=float, help="whitened step size on the components (default per problem)")
     ap.add_argument("--heldout", type=int, help="held-out targets (default 50; 3 with --quick)")
@@ -99,10 +99,10 @@ def evaluate(problem, sampler_of, y, rng, n_elbo):
 
 def reference_fit(problem, y, K, steps, samples, seed):
     """A Gaussian mixture with K components fitted to the single target y by the best unconditional pipeline
-    for these robots: `pinvi.seeding.seed_mixture` (projected Sobol starts, Laplace covariances; the problem's
-    seeding options) then `pinvi.seeding.refine` (whitened VI at T = 1, S = samples, Adam 0.05 on the factors
+    for these robots: `pinvi.inference.seeding.seed_mixture` (projected Sobol starts, Laplace covariances; the problem's
+    seeding options) then `pinvi.inference.seeding.refine` (whitened VI at T = 1, S = samples, Adam 0.05 on the factors
     and REF_LR_MEANS on the means, cosine decay). Returns (mixture, seconds, evaluations)."""
-    from pinvi.seeding import refine, seed_mixture
+    from pinvi.inference.seeding import refine, seed_mixture
     fixed = problem.fixed(y)
     t = time.perf_counter()
     q, ev = seed_mixture(fixed, K, "gaussian", seed=seed, **problem.info.get("seeding", {}))
@@ -183,7 +183,7 @@ def figure(problem, model, Ys, path, seed=0, n=25):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
-    from pinvi.problems_conditional import foot_targets, sole_corners
+    from pinvi.problems.conditional import foot_targets, sole_corners
     from pinvi.problems import RIGHT_SOLE
     rng = np.random.default_rng(seed)
     robot = problem.robot
@@ -350,7 +350,7 @@ def write_tables(summaries, out, argv):
              "Held-out targets: drawn from p(y) with a separate random stream, never used in training. Per target, "
              "1000 samples of q(· | y) for the success rate, the gripper error and the spread (mean per-coordinate "
              "std of the successful samples); −ELBO from fresh samples. Reference: a Gaussian mixture with the same K "
-             "fitted to that single target (`pinvi.seeding.seed_mixture`, then `refine`: whitened VI at T = 1; "
+             "fitted to that single target (`pinvi.inference.seeding.seed_mixture`, then `refine`: whitened VI at T = 1; "
              "steps and samples per component in summary.json). Training: `seed_conditional` start and whitened "
              "steps (init seeded), or box start and plain Adam steps (init box).", "",
              "| problem | init | K | steps | train evals | train s | success | gripper err (mm) | −ELBO median | spread | "

@@ -16,7 +16,7 @@ says; a lower bound) and, for comparison, by importance sampling with the fitted
 The predicted share of samples of p̃_UG meeting all objectives is Σ_c mass_c · share_all(fit c), compared
 with (b)'s share.
 
-Initialisation: `pinvi.seeding.seed_mixture` (projected Sobol starts with Laplace covariances; counted) on
+Initialisation: `pinvi.inference.seeding.seed_mixture` (projected Sobol starts with Laplace covariances; counted) on
 (a)'s target for (a) and on the abandoned target for the abandoned fit; (b) starts from half of each set of
 seeds (components in both modes, equal weights), so that the fit itself decides their weights.
 
@@ -120,8 +120,8 @@ def figure(path, runs, n_draw):
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser().parse_args(argv)
-    from pinvi.mixtures import GaussianMixture
-    from pinvi.seeding import seed_mixture
+    from pinvi.distributions import GaussianMixture
+    from pinvi.inference.seeding import seed_mixture
 
     cfg = C.settings(args, QUICK, FULL)
     K = cfg["components"]

@@ -12,7 +12,7 @@ Table (table.csv / table.md): quantiles (5, 25, 50, 75, 95 %) of |e_y(x) − 1.2
 samples of q, and for reference those of a mixture fitted to line2d itself (σ = 0.05, no projection).
 fits.csv: per fit K, family, steps, evaluations (initialisation included), seconds, −ELBO ± standard error
 (10 000 samples), success rate, and BC / OVL against its own p̃ on a grid of [−π, π]².
-Initialisation: EM on p̃ at Sobol points of the box (`pinvi.initialise`, method "em"; counted).
+Initialisation: EM on p̃ at Sobol points of the box (`pinvi.inference.starts`, method "em"; counted).
 Same arguments, same numbers.
 """
 
@@ -62,8 +62,8 @@ def quantile_row(label, err, radius):
 
 
 def run_fit(problem, cfg, args, label):
-    from pinvi import metrics
-    from pinvi.initialise import initial_mixture
+    from pinvi.evaluation import metrics
+    from pinvi.inference.starts import initial_mixture
 
     t = C.Timer()
     q, init_evals = initial_mixture(problem, cfg["components"], args.family, seed=args.seed, method="em",

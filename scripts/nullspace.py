@@ -10,7 +10,7 @@ Cases (bimanual5, left arm = primary):
   primary-only: conflicting targets with the left-arm expert alone (arms="left").
 Every fit follows the target's own gradient (filtered in (c)); −ELBO is reported with the unfiltered log p̃
 (target.log_prob). Initialisation: K means at Sobol points of [−π, π]⁵ climbed by Adam on the same
-(filtered) gradient, isotropic covariances (`pinvi.initialise.initial_mixture`, box + climb; counted).
+(filtered) gradient, isotropic covariances (`pinvi.inference.starts.initial_mixture`, box + climb; counted).
 
 Table (table.csv / table.md): each arm's median task error ‖hand − target‖ over samples of q, success
 rates, −ELBO ± standard error, evaluations, seconds. The requirement checked: (c)'s primary (left) error
@@ -63,7 +63,7 @@ def hand_errors(problem, X):
 
 
 def run_case(key, cfg, args):
-    from pinvi.initialise import initial_mixture
+    from pinvi.inference.starts import initial_mixture
     from pinvi.problems import make_problem
 
     title, options = CASES[key]

@@ -6,7 +6,7 @@
 
 Two Gaussian mixtures: one fitted to panda7 + the obstacle expert log Φ((d_min(x) − 0.02)/0.01)
 (make_problem("obstacles"); d_min from coal on panda_collision.urdf's capsules), one to panda7 alone
-(make_problem("obstacles", obstacle=False)). Initialisation: `pinvi.seeding.seed_mixture` (projected Sobol
+(make_problem("obstacles", obstacle=False)). Initialisation: `pinvi.inference.seeding.seed_mixture` (projected Sobol
 starts, Laplace covariances; counted).
 
 Collision-free rate: an independent check, not the fitted expert: a fresh Pinocchio GeometryModel from the
@@ -81,7 +81,7 @@ class MeshCheck:
 
 
 def run(key, title, problem, p_obs, checker, cfg, args):
-    from pinvi.seeding import seed_mixture
+    from pinvi.inference.seeding import seed_mixture
 
     t = C.Timer()
     q, init_ev = seed_mixture(problem, cfg["components"], "gaussian", seed=args.seed)

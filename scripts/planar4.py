@@ -4,7 +4,7 @@
     python scripts/planar4.py --quick               # CI: one seed, 300 k evaluations, ~10 s
     python scripts/planar4.py --seeds 3 --out DIR   # one seed
 
-Strategy (pinvi.strategies), every target evaluation counted (the target's own counter is checked):
+Strategy (pinvi.inference.strategies), every target evaluation counted (the target's own counter is checked):
 1. N0 = 1024 quasi-random starts from the prior N(0, diag(1, 0.2², …)) (Sobol through the normal
    quantile), each climbed uphill on log p̃ by Adam, step 0.03 → 3e-4 over 150 steps (155 k evaluations);
 2. the K = 256 best climbed points become the means of K Gaussians with covariance (1e-3)² I, equal
@@ -14,12 +14,12 @@ Strategy (pinvi.strategies), every target evaluation counted (the target's own c
    4 samples per component on average, half of them allocated by weight, step 0.15 → 0.01 by a cosine)
    until the budget is spent; every component is split in two along its widest direction after 30 % and
    60 % of the budget (256 → 512 → 1024 components).
-The final −ELBO (pinvi.metrics.neg_elbo, fresh samples) is evaluated after the budget and its
-evaluations are reported separately; so are the modes and masses per goal (pinvi.metrics.planar4_modes
+The final −ELBO (pinvi.evaluation.metrics.neg_elbo, fresh samples) is evaluated after the budget and its
+evaluations are reported separately; so are the modes and masses per goal (pinvi.evaluation.metrics.planar4_modes
 with the end effector e(x) = Σ_i (cos, sin)(θ1 + … + θi)).
 
 Record (seed 0 unless noted, −ELBO from fresh samples after 1 M evaluations): Adam on the
-reparameterised gradient (pinvi.elbo) with scale-free Cholesky steps and whitened mean steps, K = 128,
+reparameterised gradient (pinvi.inference.objectives) with scale-free Cholesky steps and whitened mean steps, K = 128,
 climbed starts: 16.3 (15.3 with S = 8; 16.6 annealed from T = 10; 18.4 without the score term); iBLR
 without splits: K = 128 12.17, K = 256 12.03 (seeds 0-2: 12.03-12.04), K = 384 / 512: 12.02-12.07;
 + splits 256 → 1024: 11.73. No gain: temperature annealing (T0 = 10: 12.03), antithetic samples (12.05),
@@ -41,10 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pinvi.metrics import neg_elbo, planar4_modes
-from pinvi.mixtures import GaussianMixture
+from pinvi.evaluation.metrics import neg_elbo, planar4_modes
+from pinvi.distributions import GaussianMixture
 from pinvi.problems import make_problem
-from pinvi.strategies import climb, cluster_labels, fit_ngvi, normal_starts, select_starts
+from pinvi.inference.strategies import climb, cluster_labels, fit_ngvi, normal_starts, select_starts
 
 GOAL_NAMES = ["(7, 0)", "(-7, 0)", "(0, 7)", "(0, -7)"]
 PRIOR_STD = np.r_[1.0, 0.2 * np.ones(9)]          # benchmarks.md: N(0, diag(1.0², 0.2², …, 0.2²))

@@ -5,11 +5,11 @@
     python scripts/table1.py --quick --out tmp     # a CI-sized subset (K = 1, 5; one seed; few steps)
     python scripts/table1.py --components 20 --families banana --seeds 0 1 --steps 2000
 
-Each fit: make_problem("line2d"), an initial mixture (`pinvi.initialise.initial_mixture`, by default
-`method="em"`: EM on p̃ at 2¹⁶ Sobol points of the box, whose evaluations are counted), `pinvi.fit.fit`,
+Each fit: make_problem("line2d"), an initial mixture (`pinvi.inference.starts.initial_mixture`, by default
+`method="em"`: EM on p̃ at 2¹⁶ Sobol points of the box, whose evaluations are counted), `pinvi.inference.loop.fit`,
 then the metrics of /work/shared/benchmarks.md (line2d): BC, OVL, D½ = −2 log BC and the paper-style
 2(1 − BC) on the 512 × 512 grid of cell midpoints of [−π, π]², and the −ELBO with its standard error from
-10 000 fresh samples (`pinvi.metrics.neg_elbo`). Seconds are initialisation + fit (not the metrics).
+10 000 fresh samples (`pinvi.evaluation.metrics.neg_elbo`). Seconds are initialisation + fit (not the metrics).
 
 Output folder: fits.csv (one row per fit), table.md (medians over seeds beside the paper's figures),
 figure.png (p̃ with iso-lines and q for banana and Gaussian mixtures at the same K), models/*.npz.
@@ -73,9 +73,9 @@ def log(msg):
 
 def run_one(problem, grid_log_p, grid_X, family, K, seed, args):
     """One fit and its metrics: (row dict, fitted mixture)."""
-    from pinvi import metrics
-    from pinvi.fit import fit
-    from pinvi.initialise import initial_mixture
+    from pinvi.evaluation import metrics
+    from pinvi.inference.loop import fit
+    from pinvi.inference.starts import initial_mixture
 
     t0 = time.perf_counter()
     mixture, init_evals = initial_mixture(problem, K, family, seed=seed, method=args.init, n_points=args.n_points)
@@ -198,7 +198,7 @@ def main(argv=None):
     if any(K < 1 for K in args.components) or args.steps < 0 or args.samples < 1:
         log("table1: error: components and samples must be >= 1, steps >= 0")
         return 2
-    from pinvi import metrics
+    from pinvi.evaluation import metrics
     from pinvi.problems import make_problem
 
     out = Path(args.out)

@@ -6,11 +6,11 @@ evaluated by defensive importance sampling over the joint box (benchmarks.md, pa
     python scripts/table2.py --quick --out tmp     # CI size (K = 1, 10; seed 0; short fits; n = 2^14)
     python scripts/table2.py --components 10 --families banana --seeds 0 1 2
 
-Each fit: make_problem("panda7"); `pinvi.seeding.seed_mixture` (2K Sobol starts in the joint box, projected
+Each fit: make_problem("panda7"); `pinvi.inference.seeding.seed_mixture` (2K Sobol starts in the joint box, projected
 onto the gripper target by 20 Levenberg–Marquardt steps, Laplace / Gauss–Newton covariances; its
-evaluations counted); `pinvi.fit.fit` (Adam on the reparameterised −ELBO, default schedule) with steps and
+evaluations counted); `pinvi.inference.loop.fit` (Adam on the reparameterised −ELBO, default schedule) with steps and
 samples per component depending on K (1: 1000 × 100, 10: 2000 × 50, 100: 1000 × 20). Metrics:
-`pinvi.metrics.defensive_is` over the joint box B with n = 2²⁰ points and IS seeds 0–3 (mean ± std over
+`pinvi.evaluation.metrics.defensive_is` over the joint box B with n = 2²⁰ points and IS seeds 0–3 (mean ± std over
 the IS seeds): BC, OVL, D½ = −2 log BC and 2(1 − BC) (compared with the paper's D column); −ELBO with
 its standard error from 10 000 fresh samples; success rate; per-joint standard deviation of the successful
 samples (joint 7, the wrist, barely matters for a position target and should stay wide). The uniform half
@@ -91,9 +91,9 @@ class CachedLogTarget:
 
 
 def run_one(problem, log_target, family, K, seed, args):
-    from pinvi import metrics
-    from pinvi.fit import fit
-    from pinvi.seeding import seed_mixture
+    from pinvi.evaluation import metrics
+    from pinvi.inference.loop import fit
+    from pinvi.inference.seeding import seed_mixture
 
     steps, samples = (QUICK_FIT if args.quick else FIT).get(K, (1000, 20))
     steps = args.steps if args.steps is not None else steps

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""talos34: a K = 50 Gaussian mixture (pinvi.seeding + whitened VI) against HMC (pinvi.hmc) at about the same
+"""talos34: a K = 50 Gaussian mixture (pinvi.inference.seeding + whitened VI) against HMC (pinvi.evaluation.hmc) at about the same
 wall-clock — the paper's fig:talosvariationalvssampling001 and the benchmark's talos34 metrics.
 
     python scripts/talos.py                        # full study into results/talos (3 seeds, short and long)
@@ -7,15 +7,15 @@ wall-clock — the paper's fig:talosvariationalvssampling001 and the benchmark's
     python scripts/talos.py --seeds 0 --budgets short --timed   # strict wall-clock budgets (not reproducible)
 
 Methods (all on make_problem("talos34"): the same target, value and analytic gradient):
-* vi-T<T>    — `pinvi.seeding.seed_mixture` (2K Sobol starts, problem.info["seeding"]: base height over
+* vi-T<T>    — `pinvi.inference.seeding.seed_mixture` (2K Sobol starts, problem.info["seeding"]: base height over
                [−0.6, 0.05] m, so that the legs range from straight to a deep squat; 10 Levenberg–Marquardt
                steps with a weak pull towards the start (prior_scale 1.0 on the legs, 0.3 elsewhere); Laplace / Gauss–Newton
-               covariances at cov_scale 0.25, cov_factor 0.5), then `pinvi.seeding.refine` (whitened VI,
+               covariances at cov_scale 0.25, cov_factor 0.5), then `pinvi.inference.seeding.refine` (whitened VI,
                S = 10 samples per component, Adam 0.05 on the factors, cosine decay, target tempered at T:
                maximises E_q log p̃ + T·H(q); one run per --temperatures value, default 0.3 and 0.5). All
                evaluations counted; seconds = seeding + refinement.
 * hmc-4      — 4 chains from half_sitting (x = 0), 16 leapfrog steps, step size by dual averaging and a
-               diagonal mass matrix adapted in the warm-up (pinvi.hmc), warm-up = half the iterations;
+               diagonal mass matrix adapted in the warm-up (pinvi.evaluation.hmc), warm-up = half the iterations;
                draws = all post-warm-up states of all chains.
 * hmc-50     — the same with 50 chains from half_sitting and 10 leapfrog steps (batches amortise the
                per-call overhead of the target: ~6 ms per call here).
@@ -121,7 +121,7 @@ def figure(problem, samples, path, seed=0, n=100):
 
 # ---------------------------------------------------------------------------------------------- runs
 def _metrics(problem, X, info_right_arm):
-    from pinvi import metrics
+    from pinvi.evaluation import metrics
 
     ok, per = problem.success(X)
     sp = metrics.spread(X, ok, subset=info_right_arm)
@@ -134,8 +134,8 @@ def _metrics(problem, X, info_right_arm):
 
 
 def run_vi(problem, K, seed, budget, args, temperature):
-    from pinvi import metrics
-    from pinvi.seeding import refine, seed_mixture
+    from pinvi.evaluation import metrics
+    from pinvi.inference.seeding import refine, seed_mixture
 
     t0 = time.perf_counter()
     q, ev = seed_mixture(problem, K, "gaussian", seed=seed, iters=10, **problem.info["seeding"])
@@ -170,8 +170,8 @@ def _method_names(args):
 
 
 def run_hmc(problem, variant, K, seed, budget, args, seconds=None):
-    from pinvi.hmc import HMC
-    from pinvi.seeding import seed_mixture
+    from pinvi.evaluation.hmc import HMC
+    from pinvi.inference.seeding import seed_mixture
 
     cfg = HMC_VARIANTS[variant]
     C, L = cfg["n_chains"], cfg["n_leapfrog"]

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pinvi.robots import load_robot
+from pinvi.robot import load_robot
 
 
 def central_jacobian(f, x, eps=1e-6):

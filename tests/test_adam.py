@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pinvi.adam import Adam
+from pinvi.inference.adam import Adam
 from pinvi.errors import NonFiniteError
 
 

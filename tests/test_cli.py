@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pinvi.cli import main
-from pinvi.mixtures import load
+from pinvi.distributions import load
 
 
 def test_fit_writes_model_metrics_history_and_figure(tmp_path, capsys):
@@ -65,7 +65,7 @@ def test_time_budget_is_a_normal_end(tmp_path, capsys):
 
 
 def test_fit_a_conditional_problem_writes_a_conditional_model_and_held_out_figures(tmp_path, capsys):
-    from pinvi.mixtures.conditional import ConditionalGaussianMixture
+    from pinvi.distributions.conditional import ConditionalGaussianMixture
     out = tmp_path / "c"
     assert main(["fit", "panda7c", "--steps", "20", "-K", "4", "--samples", "1", "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())

@@ -8,7 +8,7 @@ import pinocchio as pin
 import pytest
 
 from conftest import assert_close_rel, robot
-from pinvi.kinematics import Kinematics
+from pinvi.robot.kinematics import Kinematics
 from pinvi.transformations.collision import (Box, Capsule, CollisionDistance, Cylinder, Mesh, Sphere, convex_hull,
                                              obstacle, robot_geometry)
 from pinvi.transformations.frames import FramePosition

@@ -8,15 +8,36 @@ import time
 import numpy as np
 import pytest
 
-from pinvi.conditional import (BoxSampler, DatasetSampler, FixedTask, ShellSampler, draw_eta, fit_conditional,
-                               initial_conditional, neg_elbo_and_grad, neg_elbo_at)
-from pinvi.elbo import neg_elbo_estimate
-from pinvi.errors import NonFiniteError
-from pinvi.fit import fit
-from pinvi.mixtures import GaussianMixture
-from pinvi.mixtures.conditional import ConditionalGaussianMixture
-
 from conftest import central_jacobian
+
+from pinvi.distributions import GaussianMixture
+from pinvi.distributions.conditional import ConditionalGaussianMixture
+from pinvi.errors import NonFiniteError
+from pinvi.inference.hooks import FactorRepair, Reseed, WeightFreeze
+from pinvi.inference.loop import Budget, run
+from pinvi.inference.objectives import ELBO, ConditionalELBO, neg_elbo
+from pinvi.inference.objectives import conditional_neg_elbo_and_grad as neg_elbo_and_grad
+from pinvi.inference.objectives import draw_eta_conditional as draw_eta
+from pinvi.inference.rules import Adam, WhitenedAdam
+from pinvi.inference.starts import conditional_box_mixture as initial_conditional
+from pinvi.tasks import BoxSampler, DatasetSampler, FixedTask, ShellSampler
+
+
+def neg_elbo_at(model, target, y, n=10000, rng=None):
+    return neg_elbo(model.at(y), FixedTask(target, y), n=n, rng=rng)
+
+
+def fit_conditional(target, model, sampler, *, steps, tasks=8, samples=4, seed=0, score=True, lr=None, whitened=True,
+                    reseed_every=0, gate_fraction=0.2, max_condition=1e8, **kw):
+    """The conditional training as the recipes run it: the one loop with the conditional −ELBO."""
+    rule = WhitenedAdam(samples=samples, score=score, lr=lr) if whitened else Adam(samples=samples, score=score,
+                                                                                   lr=lr)
+    hooks = [WeightFreeze(gate_fraction), FactorRepair(max_condition)]
+    if reseed_every:
+        hooks.append(Reseed(reseed_every))
+    kw.setdefault("progress", False)
+    return run(ConditionalELBO(target, sampler, tasks), model, rule, Budget(steps=steps, seconds=kw.pop("seconds", None)),
+               hooks=hooks, seed=seed, **kw)
 
 
 # ------------------------------------------------------------------ analytic conditional targets
@@ -117,16 +138,16 @@ def test_log_prob_is_the_gaussian_mixture_at_y_and_its_x_gradient_matches_fd(gat
 
 @pytest.mark.parametrize("gate", GATES)
 def test_many_task_rows_take_the_chunked_path_with_the_same_results(gate, monkeypatch):
-    import pinvi.mixtures.conditional as mc
+    import pinvi.distributions.conditional as mc
     rng = np.random.default_rng(11)
     m = random_model(gate, rng)
     X, Y = rng.normal(size=(300, 3)), rng.normal(size=(300, 2))
     idx = np.arange(300)
     w = rng.random(300)
-    args = (X, m.normalise(Y), idx, m.log_gates(Y), m._factors())
-    ref = m._density_pass(*args, wn=w)
+    args = (X, m.normalise(Y), idx, m.log_gates(Y), m.factors())
+    ref = m.density_pass(*args, wn=w)
     monkeypatch.setattr(mc, "_CHUNK_ELEMENTS", 64)          # 300 tasks are now "many": means per chunk
-    out = m._density_pass(*args, wn=w)
+    out = m.density_pass(*args, wn=w)
     np.testing.assert_allclose(out[0], ref[0], atol=1e-12)
     np.testing.assert_allclose(out[1], ref[1], atol=1e-12)
     for k in ref[2]:
@@ -271,65 +292,8 @@ def test_objective_gradient_matches_finite_differences(gate, score):
     assert np.isclose(v, np.mean(np.sum(m.gates(Y) * d, 1)))
 
 
-@pytest.mark.parametrize("gate", GATES)
-def test_whitened_gradient_is_the_chain_rule_of_the_whitened_coordinates(gate):
-    """whitened_grads = ∂L̂/∂(m, V, a) at 0 for c + L m, W + L V, L A(a) (apply_whitened), by central FD."""
-    from pinvi.conditional import apply_whitened, whitened_grads
-    rng = np.random.default_rng(11)
-    m = random_model(gate, rng)
-    t = CurvedTarget()
-    Y = rng.normal(size=(3, 2))
-    eta = draw_eta(m, 3, 4, rng)
-    _, grads, _ = neg_elbo_and_grad(m, t, Y, eta=eta)
-    g = whitened_grads(m, grads)
-    base = m.get_params()
-    for key in ("c", "W", "chol_raw"):
-        shape = base[key].shape
-        mask = np.tril(np.ones(shape[1:])) if key == "chol_raw" else np.ones(shape[1:])
-
-        def f(z):
-            m.set_params(base)
-            delta = {k: np.zeros_like(base[k]) for k in ("c", "W", "chol_raw")}
-            delta[key] = z.reshape(shape) * mask
-            apply_whitened(m, delta)
-            return neg_elbo_and_grad(m, t, Y, eta=eta)[0]
-        fd = central_jacobian(f, np.zeros(int(np.prod(shape))), eps=1e-6).reshape(shape) * mask
-        m.set_params(base)
-        err = np.max(np.abs(g[key] - fd))
-        assert err <= 1e-6 * max(1.0, np.max(np.abs(fd))), f"{gate} {key}: max error {err:.3e}"
-        assert np.max(np.abs(g[key])) > 1e-3                      # a real gradient, not zeros
-    for key in m.gate_keys:
-        assert g[key] is grads[key]
-
-
-def test_whitened_step_equals_a_plain_step_at_unit_factors_and_scales_with_the_factor():
-    """With L_k = I the whitened and the plain Adam steps coincide; with L_k = s·I the mean moves s times as far."""
-    from pinvi.adam import Adam
-    from pinvi.conditional import _whitened_step
-    rng = np.random.default_rng(2)
-    t = CurvedTarget()
-    Y = rng.normal(size=(3, 2))
-    moves = {}
-    for s in (1.0, 0.01):
-        base = ConditionalGaussianMixture(rng.normal(size=(2, 3)), W=rng.normal(size=(2, 3, 2)),
-                                          chol=np.broadcast_to(s * np.eye(3), (2, 3, 3)).copy())
-        eta = draw_eta(base, 3, 4, np.random.default_rng(0))
-        _, grads, _ = neg_elbo_and_grad(base, t, Y, eta=eta)
-        plain, white = base.copy(), base.copy()
-        Adam(lr=0.05).step(plain.params, grads)
-        _whitened_step(white, Adam(lr=0.05), grads, 1.0, ())
-        if s == 1.0:
-            for key in plain.params:
-                np.testing.assert_allclose(white.params[key], plain.params[key], atol=1e-12, err_msg=key)
-        moves[s] = (np.abs(white.params["c"] - base.params["c"]).max(),
-                    np.abs(plain.params["c"] - base.params["c"]).max())
-    # Adam's plain step moves c by ≈ lr whatever the scale; the whitened one by ≈ lr · s
-    assert moves[0.01][1] == pytest.approx(moves[1.0][1], rel=0.05)
-    assert moves[0.01][0] == pytest.approx(0.01 * moves[1.0][0], rel=0.05)
-
-
 def test_objective_with_one_task_is_the_unconditional_elbo():
-    from pinvi.elbo import neg_elbo_and_grad as plain
+    from pinvi.inference.objectives import neg_elbo_and_grad as plain
     rng = np.random.default_rng(6)
     m = random_model("softmax", rng)
     t = CurvedTarget()
@@ -386,10 +350,11 @@ def test_concentrated_task_distribution_matches_a_gaussian_mixture_fitted_at_tha
     means = rng.normal(size=(K, 3))
     chol = np.broadcast_to(0.5 * np.eye(3), (K, 3, 3)).copy()
     gm = GaussianMixture(means, chol=chol)
-    fit(FixedTask(t, y0), gm, steps=steps, samples=S, seed=seed, progress=False)
+    run(ELBO(FixedTask(t, y0)), gm, WhitenedAdam(samples=S), Budget(steps=steps), hooks=[WeightFreeze(0.2)],
+        seed=seed, progress=False)
     cm = ConditionalGaussianMixture(means, chol=chol, task_dim=2, y_shift=y0)
-    fit_conditional(t, cm, DatasetSampler(y0[None]), steps=steps, tasks=1, samples=S, seed=seed, progress=False)
-    e_gm = neg_elbo_estimate(gm, FixedTask(t, y0), 40000, np.random.default_rng(0))[0]
+    fit_conditional(t, cm, DatasetSampler(y0[None]), steps=steps, tasks=1, samples=S, seed=seed)
+    e_gm = neg_elbo(gm, FixedTask(t, y0), 40000, np.random.default_rng(0)).value
     e_cm = neg_elbo_at(cm, t, y0, n=40000, rng=np.random.default_rng(0)).value
     assert abs(e_cm - e_gm) < 0.5, (e_cm, e_gm)
 
@@ -398,7 +363,7 @@ def test_concentrated_task_distribution_matches_a_gaussian_mixture_fitted_at_tha
 def _small_fit(**kw):
     t = CurvedTarget()
     m = initial_conditional([-2, -2, -2], [2, 2, 2], 3, BoxSampler([-1, -1], [1, 1]), seed=0)
-    args = dict(steps=40, tasks=3, samples=4, seed=7, progress=False, reseed_every=10)
+    args = dict(steps=40, tasks=3, samples=4, seed=7, reseed_every=10)
     args.update(kw)
     return m, fit_conditional(t, m, BoxSampler([-1, -1], [1, 1]), **args)
 
@@ -425,38 +390,41 @@ def test_same_seed_same_result_gates_frozen_first_and_progress_lines():
 def test_reseeding_judges_components_over_p_y_not_over_one_batch_of_tasks():
     """Local gates: a component with no mass at this step's tasks but mass elsewhere in p(y) stays; a component
     without mass anywhere is moved to a sample of the batch."""
-    from pinvi.adam import Adam
-    from pinvi.conditional import _reseed
+    from pinvi.inference.rules import StepContext
     t = CurvedTarget(dim=2, task_dim=1)
     sampler = BoxSampler([-1.0], [1.0])
     m = ConditionalGaussianMixture(np.array([[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]]), task_dim=1,
                                    gate_A=np.array([[-20.0], [0.0], [20.0]]), gate_b=np.zeros(3))
+    objective = ConditionalELBO(t, sampler, tasks=4)
+    rule = Adam(samples=3)
+    rule.prepare(m, objective)
     Y = np.full((4, 1), -1.0)                                  # this step's tasks: all where component 0 rules
     _, grads, info = neg_elbo_and_grad(m, t, Y, n_samples=3, rng=np.random.default_rng(0))
     assert info["gates"].mean(0)[2] < 1e-12                     # invisible in the batch ...
-    probe = sampler(1024, np.random.default_rng(1))
+    hook = Reseed(every=1, threshold=1e-3)
+    ctx = StepContext(step=0, fraction=0.5, lr_scale=1.0, rng=np.random.default_rng(1))
     before = m.get_params()
-    assert len(_reseed(m, Adam(), info, 1e-3, probe)) == 0     # ... but alive over p(y): not moved
+    assert hook.after_step(ctx, m, objective, rule, info) == 0  # ... but alive over p(y): not moved
     for key in before:
         np.testing.assert_array_equal(m.params[key], before[key])
     m.params["logits"][1] = -60.0                               # component 1: no mass anywhere
     _, grads, info = neg_elbo_and_grad(m, t, Y, n_samples=3, rng=np.random.default_rng(0))
-    opt = Adam()
-    opt.step(m.params, grads)
-    moved = _reseed(m, opt, info, 1e-3, probe)
-    assert moved.tolist() == [1]
+    rule.opt.step(m.params, grads)
+    assert hook.after_step(ctx, m, objective, rule, info) == 1
+    assert np.all(rule.opt.t["c"][1] == 0) and np.all(rule.opt.t["c"][0] == 1)   # its optimiser rows restart
     assert any(np.allclose(m.c[1] + m.W[1] @ Y[0], x) for x in info["X"])  # its mean now sits on a sample
+    assert m.gates(np.array([[0.3]]))[0, 1] > 0.01                        # and it has mass again
 
 
 def test_resume_from_checkpoint_equals_uninterrupted_run(tmp_path):
     m_full, _ = _small_fit()
     ck = tmp_path / "ck.npz"
-    m_a, r = _small_fit(checkpoint=ck, checkpoint_every=20, time_budget=0.0)
+    m_a, r = _small_fit(checkpoint=ck, checkpoint_every=20, seconds=1e-9)
     assert r.steps == 1 and "time budget" in r.stopped
     m_b, r2 = _small_fit(checkpoint=ck, resume=True)
     assert r2.steps == 40 and len(r2.history["neg_elbo"]) == 40
     for k, v in m_full.params.items():
-        np.testing.assert_allclose(m_b.params[k], v, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(m_b.params[k], v)
 
 
 def test_nan_in_target_stops_cleanly_and_keeps_last_good_parameters():
@@ -472,36 +440,34 @@ def test_nan_in_target_stops_cleanly_and_keeps_last_good_parameters():
             return lp, g
     m = initial_conditional([-2, -2, -2], [2, 2, 2], 3, BoxSampler([-1, -1], [1, 1]), seed=0)
     buf = io.StringIO()
-    r = fit_conditional(Breaks(), m, BoxSampler([-1, -1], [1, 1]), steps=20, tasks=2, samples=3, seed=0,
-                        progress=False, out=buf)
-    assert r.steps == 5 and "stopped at step 5" in r.stopped and "target" in r.stopped
+    r = fit_conditional(Breaks(), m, BoxSampler([-1, -1], [1, 1]), steps=20, tasks=2, samples=3, seed=0, out=buf)
+    assert r.steps == 5 and "stopped in step 6" in r.stopped and "target" in r.stopped and r.status == "non-finite"
     assert all(np.all(np.isfinite(v)) for v in m.params.values())
     assert len(r.history["neg_elbo"]) == 5 and "stopped" in buf.getvalue()
 
 
 def test_ill_conditioned_factors_are_repaired_to_their_diagonal():
-    from pinvi.adam import Adam
-    from pinvi.conditional import _repair_factors
+    from pinvi.inference.rules import StepContext
+    from pinvi.linalg import chol_from_raw
     rng = np.random.default_rng(0)
     D = 12
     L = np.broadcast_to(np.eye(D), (2, D, D)).copy()
     L[1] = np.tril(np.full((D, D), 0.5), -1) + np.diag(np.full(D, 1e-3))      # cond ~ 500^(D−1)
     m = ConditionalGaussianMixture(np.zeros((2, D)), chol=L, task_dim=1)
-    opt = Adam()
-    opt.step(m.params, {k: rng.normal(size=v.shape) for k, v in m.params.items()})
+    objective = ConditionalELBO(CurvedTarget(D, 1), BoxSampler([0.0], [1.0]))
+    rule = Adam()
+    rule.prepare(m, objective)
+    rule.opt.step(m.params, {k: rng.normal(size=v.shape) for k, v in m.params.items()})
     before = m.get_params()
-    assert list(_repair_factors(m, opt, 1e8)) == [1]
+    ctx = StepContext(step=0, fraction=0.5, lr_scale=1.0, rng=rng)
+    assert FactorRepair(1e8).after_step(ctx, m, objective, rule, {}) == 1
     np.testing.assert_array_equal(m.params["chol_raw"][0], before["chol_raw"][0])
     np.testing.assert_allclose(m.chol[1], np.diag(np.diagonal(m.chol[1])))
-    np.testing.assert_allclose(np.diagonal(m.chol[1]), np.diagonal(_chol(before["chol_raw"][1])))
+    np.testing.assert_allclose(np.diagonal(m.chol[1]), np.diagonal(chol_from_raw(before["chol_raw"][1:])[0]))
+    opt = rule.opt
     assert np.all(opt.t["chol_raw"][1] == 0) and np.all(opt.t["chol_raw"][0] == 1) and np.all(opt.t["c"] == 1)
     X = rng.normal(size=(5, D))
     assert np.all(np.isfinite(m.log_prob(X, np.zeros(1))))
-
-
-def _chol(raw):
-    from pinvi.mixtures.conditional import _chol_from_raw
-    return _chol_from_raw(raw[None])[0]
 
 
 def test_samplers():
@@ -552,11 +518,11 @@ def test_bad_input_gets_clear_errors():
         neg_elbo_and_grad(m, lambda x: x, np.zeros((2, 2)), 2)
     t = CurvedTarget()
     with pytest.raises(ValueError, match="task sampler returned shape"):
-        fit_conditional(t, m, lambda n, rng: np.zeros((n, 3)), steps=2, progress=False)
+        fit_conditional(t, m, lambda n, rng: np.zeros((n, 3)), steps=2)
     with pytest.raises(ValueError, match="non-finite task parameters"):
-        fit_conditional(t, m, lambda n, rng: np.full((n, 2), np.nan), steps=2, progress=False)
-    with pytest.raises(ValueError, match="tasks must be a positive integer"):
-        fit_conditional(t, m, BoxSampler([0, 0], [1, 1]), steps=2, tasks=0, progress=False)
+        fit_conditional(t, m, lambda n, rng: np.full((n, 2), np.nan), steps=2)
+    with pytest.raises(ValueError, match="tasks .* must be a positive integer"):
+        fit_conditional(t, m, BoxSampler([0, 0], [1, 1]), steps=2, tasks=0)
     with pytest.raises(ValueError, match=r"y must have shape \(2,\)"):
         FixedTask(t, np.zeros(3))
 
@@ -564,7 +530,7 @@ def test_bad_input_gets_clear_errors():
 # ------------------------------------------------------------------ the conditional problems
 def test_conditional_problems_reduce_to_their_unconditional_versions(panda, talos):
     from pinvi.problems import make_problem
-    from pinvi.problems_conditional import make_problem as make_conditional
+    make_conditional = make_problem
     rng = np.random.default_rng(0)
     X = rng.normal(size=(30, 34)) * 0.05
     t34 = make_problem("talos34")
@@ -591,7 +557,9 @@ def test_conditional_problems_reduce_to_their_unconditional_versions(panda, talo
 def test_talos34f_support_hull_and_per_sample_targets(talos):
     from scipy.spatial import ConvexHull
     from pinvi.problems import RIGHT_SOLE
-    from pinvi.problems_conditional import HalfPlanes, foot_targets, make_problem, sole_corners, support_lines
+    from pinvi.experts import HalfPlanes
+    from pinvi.problems import make_problem
+    from pinvi.problems.conditional import foot_targets, sole_corners, support_lines
     rng = np.random.default_rng(1)
     p = make_problem("talos34f")
     Y = p.sampler(200, rng)
@@ -658,8 +626,8 @@ def test_experiment_script_quick_mode_writes_its_outputs(tmp_path):
 
 
 def test_generic_load_dispatches_conditional_files(tmp_path):
-    from pinvi.mixtures import load
-    from pinvi.mixtures.conditional import ConditionalGaussianMixture
+    from pinvi.distributions import load
+    from pinvi.distributions.conditional import ConditionalGaussianMixture
     rng = np.random.default_rng(0)
     m = ConditionalGaussianMixture(rng.normal(size=(3, 4)), W=rng.normal(size=(3, 4, 2)), task_dim=2)
     m.save(tmp_path / "c.npz")

@@ -1,13 +1,12 @@
-"""The seeded start of a conditional mixture of experts (pinvi.conditional_seeding) and the fixed-task views that
-pinvi.seeding uses."""
+"""The seeded start of a conditional mixture of experts (pinvi.inference.seeding.seed_conditional) and the fixed-task
+views that the seeding uses."""
 
 import numpy as np
 import pytest
 
-from pinvi.conditional import BoxSampler, FixedTask
-from pinvi.conditional_seeding import anchors, seed_conditional
-from pinvi.problems_conditional import make_problem
-from pinvi.seeding import seed_mixture
+from pinvi.inference.seeding import anchors, seed_conditional, seed_mixture
+from pinvi.problems import make_problem
+from pinvi.tasks import BoxSampler, FixedTask
 
 
 @pytest.fixture(scope="module")

@@ -5,9 +5,9 @@ import zlib
 import numpy as np
 import pytest
 
-from pinvi.elbo import draw_eta, neg_elbo_and_grad, neg_elbo_estimate
+from pinvi.inference.objectives import draw_eta, neg_elbo, neg_elbo_and_grad
 from pinvi.errors import NonFiniteError
-from pinvi.mixtures import BananaMixture, GaussianMixture
+from pinvi.distributions import BananaMixture, GaussianMixture
 
 
 # ------------------------------------------------------------------ analytic targets
@@ -174,7 +174,7 @@ def test_value_is_kl_minus_log_z_in_expectation():
     H = 0.5 * D * (1 + np.log(2 * np.pi)) + np.log(np.diag(L[0])).sum()
     assert abs(info["entropy"] - H) < 4 * info["log_q"].std() / np.sqrt(S)
     # plain Monte Carlo estimator with its standard error
-    est, stderr = neg_elbo_estimate(q, target, 40_000, rng)
+    est, stderr = neg_elbo(q, target, 40_000, rng)[:2]
     assert 0 < stderr < 0.05 and abs(est - exact) < 4 * stderr
     # q = p: log q − log p̃ = −log Z at every sample, so the value is exact and the gradient zero
     p = GaussianMixture(target.mean[None], np.linalg.cholesky(target.cov)[None])
@@ -189,7 +189,7 @@ def test_value_is_kl_minus_log_z_in_expectation():
     se_means = np.sqrt(np.diag(target.prec) / S)
     assert np.all(np.abs(grads["means"][0]) < 5 * se_means)
     assert np.abs(grads["chol_raw"]).max() < 0.05
-    est, stderr = neg_elbo_estimate(p, target, 100, rng)
+    est, stderr = neg_elbo(p, target, 100, rng)[:2]
     assert abs(est + target.log_z) < 1e-12 and stderr < 1e-12
 
 
@@ -277,7 +277,7 @@ def test_non_finite_target_raises_naming_the_target():
             return v
 
     with pytest.raises(NonFiniteError, match="target"):
-        neg_elbo_estimate(m, NaNLogProb(D), 100, rng)
+        neg_elbo(m, NaNLogProb(D), 100, rng)
 
 
 def test_non_finite_mixture_raises_naming_the_mixture():

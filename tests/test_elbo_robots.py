@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from pinvi.elbo import draw_eta, neg_elbo_and_grad
-from pinvi.mixtures import BananaMixture, GaussianMixture
+from pinvi.inference.objectives import draw_eta, neg_elbo_and_grad
+from pinvi.distributions import BananaMixture, GaussianMixture
 from pinvi.problems import make_problem
 
 

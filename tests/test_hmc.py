@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pinvi.errors import NonFiniteError
-from pinvi.hmc import HMC, ess, hmc, split_rhat, warmup_windows
+from pinvi.evaluation.hmc import HMC, ess, hmc, split_rhat, warmup_windows
 
 
 # ---------------------------------------------------------------------------------------------- test targets
@@ -120,7 +120,7 @@ def test_wall_divergences_rejected_and_counted():
 def test_acceptance_after_adaptation_near_goal():
     """After the warm-up the mean acceptance is within 0.1 of goals 0.8 and 0.9 and follows the goal; at a
     low goal (0.6) the averaged step size of dual averaging overshoots a little (seeds 0-9: 0.61-0.73,
-    against 0.80-0.86 for 0.8 and 0.87-0.92 for 0.9; see pinvi.hmc.DUAL_AVERAGING)."""
+    against 0.80-0.86 for 0.8 and 0.87-0.92 for 0.9; see pinvi.evaluation.hmc.DUAL_AVERAGING)."""
     got = {}
     for goal, tol in ((0.6, 0.15), (0.8, 0.1), (0.9, 0.1)):
         res = HMC(TwoBump(), n_chains=4, n_leapfrog=8, step_size=0.05, target_accept=goal, seed=0).run(

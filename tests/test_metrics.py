@@ -4,8 +4,9 @@ from scipy.integrate import quad
 from scipy.optimize import least_squares
 from scipy.stats import multivariate_normal, norm
 
-from pinvi import metrics
+from pinvi.evaluation import metrics
 from pinvi.errors import NonFiniteError
+from pinvi.inference.objectives import neg_elbo
 
 
 class Gauss:
@@ -183,7 +184,7 @@ def test_neg_elbo_gaussians_closed_form():
     kl = 0.5 * (np.trace(Spi @ Sq) + (mp - mq) @ Spi @ (mp - mq) - D
                 + np.linalg.slogdet(Sp)[1] - np.linalg.slogdet(Sq)[1])
     entropy = 0.5 * np.linalg.slogdet(2 * np.pi * np.e * Sq)[1]
-    r = metrics.neg_elbo(q, target, n=10000, rng=np.random.default_rng(0))
+    r = neg_elbo(q, target, n=10000, rng=np.random.default_rng(0))
     assert r.n == 10000
     assert 0 < r.stderr < 0.1 and 0 < r.entropy_stderr < 0.1
     assert abs(r.value - (kl - log_z)) < 4 * r.stderr
@@ -191,14 +192,14 @@ def test_neg_elbo_gaussians_closed_form():
     value, stderr = r[:2]
     assert value == r.value and stderr == r.stderr
     # q = p exactly: −ELBO = −log Z with zero variance
-    r0 = metrics.neg_elbo(Gauss(mp, Sp), target, n=1000, rng=1)
+    r0 = neg_elbo(Gauss(mp, Sp), target, n=1000, rng=1)
     assert r0.value == pytest.approx(-log_z, abs=1e-9) and r0.stderr < 1e-9
 
 
 def test_neg_elbo_rejects_zero_target_density():
     q = Gauss([0.0], [[1.0]])
     with pytest.raises(NonFiniteError, match="target"):
-        metrics.neg_elbo(q, lambda X: np.where(X[:, 0] > 0, 0.0, -np.inf), n=100, rng=0)
+        neg_elbo(q, lambda X: np.where(X[:, 0] > 0, 0.0, -np.inf), n=100, rng=0)
 
 
 # ------------------------------------------------------------------------------------------- planar4

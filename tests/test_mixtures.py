@@ -6,7 +6,7 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
 from pinvi.errors import NonFiniteError
-from pinvi.mixtures import BananaMixture, GaussianMixture, Mixture, load
+from pinvi.distributions import BananaMixture, GaussianMixture, Mixture, load
 
 
 def random_chol(rng, K, D, diag=False, off=0.4, logd=0.3):

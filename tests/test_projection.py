@@ -4,8 +4,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from pinvi.kinematics import Kinematics, Needs, Tangent
-from pinvi.robots import Robot, load_robot
+from pinvi.robot.kinematics import Kinematics, Needs, Tangent
+from pinvi.robot import Robot, load_robot
 from pinvi.transformations.com import CenterOfMass
 from pinvi.transformations.frames import FramePosition
 from pinvi.transformations.joints import JointCoordinates

@@ -3,8 +3,8 @@ import pinocchio as pin
 import pytest
 
 from conftest import central_jacobian, robot
-from pinvi import robots
-from pinvi.kinematics import Kinematics, Needs
+from pinvi import robot as robots
+from pinvi.robot.kinematics import Kinematics, Needs
 
 
 def test_builtin_robots_have_the_benchmark_dimensions():
@@ -116,8 +116,8 @@ def test_robot_files_are_found_through_importlib_resources():
 
 
 def test_free_flyer_tangent_composes_vectors_without_the_block():
-    from pinvi import lie
-    from pinvi.robots import Tangent
+    from pinvi.robot import lie
+    from pinvi.robot import Tangent
     rng = np.random.default_rng(4)
     nu = rng.normal(size=(50, 6)) * 0.7
     nu[0] = 0.0

@@ -1,15 +1,15 @@
-"""pinvi.seeding: expert curvatures, term Jacobians, the LM projection, Laplace covariances, seed_mixture and
-the whitened refinement (chain rule checked by convergence to a known Gaussian)."""
+"""The IK building blocks (pinvi.ik: expert curvatures, term Jacobians, the LM projection) and the robot seeding
+(pinvi.inference.seeding: candidates, Laplace covariances, seed_mixture)."""
 
 import numpy as np
 import pytest
 
 from conftest import central_jacobian
 from pinvi.experts import ConvexPolygon, Gaussian, SoftBox, rotation_gaussian
-from pinvi.mixtures import BananaMixture, GaussianMixture
+from pinvi.distributions import BananaMixture, GaussianMixture
 from pinvi.problems import make_problem
-from pinvi.seeding import (candidates, expert_hessian, laplace_precision, project, refine, seed_mixture,
-                           term_jacobians)
+from pinvi.ik import expert_hessian, project, term_jacobians
+from pinvi.inference.seeding import candidates, laplace_precision, seed_mixture
 
 
 @pytest.fixture(scope="module")
@@ -142,66 +142,3 @@ def test_seed_mixture_validates(panda7):
         seed_mixture(panda7, 3, "student")
     with pytest.raises(ValueError):
         seed_mixture(panda7, 5, n_candidates=4)
-
-
-# ------------------------------------------------------------------------------------------ refine
-class _Gaussian2:
-    """A 2-D Gaussian target N(m, diag(s²)) with the members refine needs."""
-
-    def __init__(self, m, s):
-        self.m, self.s, self.dim, self.exact_gradient, self.temperature = np.asarray(m), np.asarray(s), 2, True, 1.0
-        self.evaluations = 0
-
-    def log_prob(self, X):
-        return -0.5 * np.sum(((X - self.m) / self.s) ** 2, axis=1) / self.temperature
-
-    def log_prob_and_grad(self, X):
-        self.evaluations += len(X)
-        return self.log_prob(X), -(X - self.m) / self.s ** 2 / self.temperature
-
-
-def test_refine_converges_in_whitened_coordinates():
-    # start roughly at the right scales (as Laplace factors are): widths 0.5 and 0.02 against 1 and 0.01
-    target = _Gaussian2([0.3, -0.2], [1.0, 0.01])
-    q = GaussianMixture(np.array([[0.0, -0.19]]), chol=np.diag([0.5, 0.02])[None])
-    r = refine(target, q, 800, samples=20, lr=0.05, lr_means=0.05, lr_final=0.05, seed=0)
-    assert r["steps"] == 800 and r["evaluations"] == 800 * 20 == target.evaluations
-    np.testing.assert_allclose(np.sqrt(np.diag(q.covariances[0])), [1.0, 0.01], rtol=0.1)
-    assert abs(q.means[0, 0] - 0.3) < 0.1 and abs(q.means[0, 1] + 0.2) < 0.002
-    assert target.temperature == 1.0
-
-
-def test_refine_rewhitening_fixes_a_badly_scaled_start():
-    # widths 0.01 and 1 against 1 and 0.01: only re-whitening (reference factor updated) gets there
-    for every, ok in ((0, False), (50, True)):
-        target = _Gaussian2([0.3, -0.2], [1.0, 0.01])
-        q = GaussianMixture(np.zeros((1, 2)), chol=np.diag([0.01, 1.0])[None])
-        refine(target, q, 1500, samples=20, lr=0.05, lr_means=0.05, lr_final=0.05, seed=0, rewhiten_every=every)
-        close = np.allclose(np.sqrt(np.diag(q.covariances[0])), [1.0, 0.01], rtol=0.1) and \
-            np.allclose(q.means[0], [0.3, -0.2], atol=0.05)
-        assert close == ok, (every, q.means[0], np.diag(q.covariances[0]))
-
-
-def test_refine_zero_rate_keeps_parameters_and_tempering_narrows():
-    target = _Gaussian2([0.0, 0.0], [1.0, 1.0])
-    q = GaussianMixture(np.array([[0.1, 0.0], [2.0, 1.0]]), chol=np.broadcast_to(np.eye(2) * 0.5, (2, 2, 2)).copy())
-    before = q.get_params()
-    refine(target, q, 3, samples=4, lr=1e-300, lr_means=1e-300)
-    for k, v in before.items():
-        np.testing.assert_allclose(q.params[k], v, rtol=0, atol=1e-12)
-    cold = GaussianMixture(np.zeros((1, 2)), chol=np.eye(2)[None])
-    refine(target, cold, 800, samples=20, temperature=0.25, lr_final=0.05, seed=1)
-    assert target.temperature == 1.0                          # restored
-    np.testing.assert_allclose(np.sqrt(np.diag(cold.covariances[0])), [0.5, 0.5], rtol=0.15)   # std √T
-
-
-def test_refine_improves_panda_elbo(panda7):
-    from pinvi.metrics import neg_elbo
-    q, _ = seed_mixture(panda7, 3, "gaussian", seed=0, iters=10)
-    ne0 = neg_elbo(q, panda7.target, n=3000, rng=np.random.default_rng(5)).value
-    r = refine(panda7.target, q, 60, samples=10, lr_means=0.02, seed=0)
-    ne1 = neg_elbo(q, panda7.target, n=3000, rng=np.random.default_rng(5)).value
-    assert r["evaluations"] == 60 * 3 * 10
-    assert ne1 < ne0 - 0.3
-    with pytest.raises(ValueError):
-        refine(panda7.target, q, -1)

@@ -77,7 +77,7 @@ def test_full_study_k20_beats_the_paper(tmp_path):
 def test_weighted_em_recovers_a_two_component_mixture():
     import numpy as np
 
-    from pinvi.initialise import weighted_em
+    from pinvi.inference.starts import weighted_em
     rng = np.random.default_rng(0)
     X = np.r_[rng.normal([-2.0, 0.0], 0.3, (3000, 2)), rng.normal([2.0, 1.0], 0.5, (1000, 2))]
     w = np.r_[np.full(3000, 1.0), np.full(1000, 3.0)]          # weights make the two halves equal
@@ -89,7 +89,7 @@ def test_weighted_em_recovers_a_two_component_mixture():
 
 
 def test_initial_mixture_em_counts_its_evaluations_and_checks_method():
-    from pinvi.initialise import initial_mixture
+    from pinvi.inference.starts import initial_mixture
     from pinvi.problems import make_problem
     p = make_problem("line2d")
     q, evals = initial_mixture(p, 3, "banana", seed=1, method="em", n_points=2 ** 12)

@@ -115,8 +115,8 @@ def test_table2_quick_outputs(table2_quick):
 
 
 def test_table2_cache_gives_identical_numbers():
-    from pinvi.metrics import defensive_is
-    from pinvi.mixtures import GaussianMixture
+    from pinvi.evaluation.metrics import defensive_is
+    from pinvi.distributions import GaussianMixture
     from pinvi.problems import make_problem
 
     t2 = _load("table2")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from conftest import assert_close_rel, central_jacobian, robot
-from pinvi.kinematics import Kinematics
+from pinvi.robot.kinematics import Kinematics
 from pinvi.transformations.com import CenterOfMass
 from pinvi.transformations.distance import PointDistances
 from pinvi.transformations.frames import FramePosition, FrameRotation, RelativePosition

@@ -5,7 +5,8 @@ from pinvi.experts.base import Expert
 from pinvi.experts.bingham import MatrixBinghamVonMisesFisher, rotation_gaussian
 from pinvi.experts.gaussian import Gaussian
 from pinvi.experts.maximum import BestOf
-from pinvi.experts.inequality import ConvexPolygon, HalfPlane, LowerBound, SoftBox, UpperBound, log_ndtr_and_ratio
+from pinvi.experts.inequality import (ConvexPolygon, HalfPlane, HalfPlanes, LowerBound, SoftBox, UpperBound,
+                                      log_ndtr_and_ratio)
 from pinvi.experts.unigauss import UniGauss
 
 __all__ = [
@@ -14,6 +15,7 @@ __all__ = [
     "MatrixBinghamVonMisesFisher",
     "rotation_gaussian",
     "HalfPlane",
+    "HalfPlanes",
     "UpperBound",
     "LowerBound",
     "SoftBox",

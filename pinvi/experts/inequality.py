@@ -305,3 +305,50 @@ class ConvexPolygon(Expert):
         kk = k[..., None]
         G = kk * (n - ds_dt) + np.roll(kk * ds_dt, 1, axis=1)
         return {"vertices": G, "std": -np.sum(k * z, axis=1)}
+
+
+class HalfPlanes(Expert):
+    """Soft intersection of half-planes n_eᵀ u ≤ b_e in R²: Σ_e log Φ((b_e − n_eᵀ u)/σ).
+
+    normals (E, 2) (used as given; unit normals make σ a distance), offsets (E,), std σ (scalar); normals and
+    offsets may be per sample, (N, E, 2) and (N, E). param_grad names: normals (N, E, 2), offsets (N, E),
+    std (N,)."""
+
+    normals = Param()
+    offsets = Param()
+    std = Param()
+
+    def __init__(self, normals, offsets, std):
+        n = check_finite("normals", normals)
+        if n.ndim not in (2, 3) or n.shape[-1] != 2:
+            raise ValueError(f"normals must have shape (E, 2) or (N, E, 2), got {n.shape}")
+        super().__init__(2)
+        E = n.shape[-2]
+        self._declare("normals", (E, 2))
+        self._declare("offsets", (E,))
+        self._declare("std", ())
+        self.set(normals=n, offsets=offsets, std=std)
+
+    def _validate(self, name, a):
+        return positive("std", a) if name == "std" else a
+
+    def _z(self, U):
+        n = self.normals
+        nu = U @ n.T if n.ndim == 2 else np.einsum("nd,ned->ne", U, n)
+        return (self.offsets - nu) / self._col("std")
+
+    def log_prob(self, U):
+        return np.sum(log_ndtr(self._z(self._rows(U))), axis=1)
+
+    def log_prob_and_grad(self, U):
+        z = self._z(self._rows(U))
+        value, ratio = log_ndtr_and_ratio(z)
+        k = ratio / self._col("std")
+        n = self.normals
+        return np.sum(value, axis=1), -(k @ n) if n.ndim == 2 else -np.einsum("ne,ned->nd", k, n)
+
+    def param_grad(self, U):
+        U = self._rows(U)
+        z = self._z(U)
+        k = log_ndtr_and_ratio(z)[1] / self._col("std")
+        return {"normals": -k[..., None] * U[:, None, :], "offsets": k, "std": -np.sum(k * z, axis=1)}

@@ -6,7 +6,7 @@ shared `Kinematics` cache (`evaluate`), so that the kinematics of a batch are co
 
 import numpy as np
 
-from pinvi.kinematics import Kinematics, Needs
+from pinvi.robot.kinematics import Kinematics, Needs
 
 
 class Transformation:

@@ -48,7 +48,7 @@ import numpy as np
 import pinocchio as pin
 
 from pinvi.errors import NonFiniteError, check_finite
-from pinvi.kinematics import Needs
+from pinvi.robot.kinematics import Needs
 from pinvi.transformations.base import Transformation
 
 # [n, vec(p nᵀ)] · (C J) = nᵀ J_lin + (p × n)ᵀ J_ang: rows 3 + 3 j + k of C hold ε_ijk on the angular rows

@@ -3,7 +3,7 @@
 T(x) = c(x) − (1/F) Σ_f p_f(x), with Jacobian J_com − (1/F) Σ_f J_lin,f; rows select e.g. (x, y).
 """
 
-from pinvi.kinematics import Needs
+from pinvi.robot.kinematics import Needs
 from pinvi.transformations.base import Transformation, row_index, select_rows
 
 

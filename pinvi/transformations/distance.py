@@ -7,7 +7,7 @@ d_ij = ‖p_i(x) − o_j‖ − r_j for robot points p_i (frame origins or offse
 import numpy as np
 
 from pinvi.errors import check_finite
-from pinvi.kinematics import Needs
+from pinvi.robot.kinematics import Needs
 from pinvi.transformations.base import Transformation
 from pinvi.transformations.frames import point_on_frame
 

@@ -11,8 +11,8 @@ Jacobian follows by dq/dx):
 
 import numpy as np
 
-from pinvi.kinematics import Needs
-from pinvi.lie import skew
+from pinvi.robot.kinematics import Needs
+from pinvi.robot.lie import skew
 from pinvi.transformations.base import Transformation, row_index, select_rows
 
 

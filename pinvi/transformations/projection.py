@@ -24,9 +24,9 @@ other than 1-DoF joints and a free-flyer root fall back to per-sample `pin.integ
 import numpy as np
 import pinocchio as pin
 
-from pinvi import lie
+from pinvi.robot import lie
 from pinvi.errors import check_batch, check_finite
-from pinvi.kinematics import Kinematics, Needs, Tangent
+from pinvi.robot.kinematics import Kinematics, Needs, Tangent
 from pinvi.transformations.base import select_rows
 
 
@@ -200,7 +200,7 @@ class IKProjection:
         N, nv = Q.shape[0], robot.nv
         tangent = Tangent("identity") if tangent is None else tangent
         if not isinstance(tangent, Tangent):
-            raise ValueError(f"tangent must be a pinvi.kinematics.Tangent, got {type(tangent).__name__}")
+            raise ValueError(f"tangent must be a pinvi.robot.kinematics.Tangent, got {type(tangent).__name__}")
         if tangent.kind != "identity":
             want = (N, 6, 6) if tangent.kind == "free_flyer" else (N, nv, nv)
             if np.shape(tangent.block) != want:

@@ -20,16 +20,19 @@ zero gradient in float64). At y = 0 it equals talos34's ConvexPolygon(SUPPORT, 0
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.special import log_ndtr
 
-from pinvi.conditional import BoxSampler, FixedTask
-from pinvi.errors import check_finite
-from pinvi.experts import Gaussian, log_ndtr_and_ratio
-from pinvi.experts.base import Expert, Param, positive
-from pinvi.problems import (CDF_MARGIN, Problem, LEFT_SOLE, RIGHT_SOLE, SUPPORT, TALOS_GRIPPER, _soft_box, _talos_box,
-                            radius, talos34_terms, talos_seeding)
-from pinvi.robots import load_robot
+import time
+
+from pinvi.experts import Gaussian, HalfPlanes
+from pinvi.inference.objectives import neg_elbo
+from pinvi.inference.recipes import ConditionalSeededStart, Recipe, SeededStart
+from pinvi.inference.rules import WhitenedAdam
+from pinvi.problems.base import CDF_MARGIN, Problem, radius, soft_box_term, unmet_objectives
+from pinvi.problems.benchmarks import (LEFT_SOLE, RIGHT_SOLE, SUPPORT, TALOS_GRIPPER, TALOS_START, talos34_terms,
+                                       talos_box)
+from pinvi.robot import load_robot
 from pinvi.target import Target, Term
+from pinvi.tasks import BoxSampler, FixedTask
 from pinvi.transformations.frames import FramePosition
 
 SOLE_HALF = np.array([0.10, 0.05])
@@ -39,54 +42,6 @@ PAD_OFFSET = 1e3
 PANDA7C_BOX = (np.array([0.3, -0.3, 0.2]), np.array([0.7, 0.3, 0.6]))
 TALOS34C_BOX = (np.array([0.0, 0.3, 0.7]), np.array([0.4, 0.7, 1.2]))
 TALOS34F_BOX = (np.array([-0.15, 0.0, -0.3]), np.array([0.15, 0.15, 0.3]))
-
-
-# ------------------------------------------------------------------------------------------ the support hull
-class HalfPlanes(Expert):
-    """Soft intersection of half-planes n_eᵀ u ≤ b_e in R²: Σ_e log Φ((b_e − n_eᵀ u)/σ).
-
-    normals (E, 2) (used as given; unit normals make σ a distance), offsets (E,), std σ (scalar); normals and
-    offsets may be per sample, (N, E, 2) and (N, E). param_grad names: normals (N, E, 2), offsets (N, E),
-    std (N,)."""
-
-    normals = Param()
-    offsets = Param()
-    std = Param()
-
-    def __init__(self, normals, offsets, std):
-        n = check_finite("normals", normals)
-        if n.ndim not in (2, 3) or n.shape[-1] != 2:
-            raise ValueError(f"normals must have shape (E, 2) or (N, E, 2), got {n.shape}")
-        super().__init__(2)
-        E = n.shape[-2]
-        self._declare("normals", (E, 2))
-        self._declare("offsets", (E,))
-        self._declare("std", ())
-        self.set(normals=n, offsets=offsets, std=std)
-
-    def _validate(self, name, a):
-        return positive("std", a) if name == "std" else a
-
-    def _z(self, U):
-        n = self.normals
-        nu = U @ n.T if n.ndim == 2 else np.einsum("nd,ned->ne", U, n)
-        return (self.offsets - nu) / self._col("std")
-
-    def log_prob(self, U):
-        return np.sum(log_ndtr(self._z(self._rows(U))), axis=1)
-
-    def log_prob_and_grad(self, U):
-        z = self._z(self._rows(U))
-        value, ratio = log_ndtr_and_ratio(z)
-        k = ratio / self._col("std")
-        n = self.normals
-        return np.sum(value, axis=1), -(k @ n) if n.ndim == 2 else -np.einsum("ne,ned->nd", k, n)
-
-    def param_grad(self, U):
-        U = self._rows(U)
-        z = self._z(U)
-        k = log_ndtr_and_ratio(z)[1] / self._col("std")
-        return {"normals": -k[..., None] * U[:, None, :], "offsets": k, "std": -np.sum(k * z, axis=1)}
 
 
 def rot_z(yaw):
@@ -185,6 +140,7 @@ class ConditionalProblem:
     description: str = ""
     task_names: tuple = ()
     info: dict = field(default_factory=dict)
+    recipe: object = None
 
     @property
     def dim(self):
@@ -219,12 +175,38 @@ class ConditionalProblem:
         return np.linalg.norm(u - self.gripper_target(Y), axis=1)
 
     def at(self, y):
-        """p̃(· | y) as an unconditional target (`pinvi.conditional.FixedTask`)."""
+        """p̃(· | y) as an unconditional target (`pinvi.tasks.FixedTask`)."""
         return FixedTask(self.target, y)
+
+    def evaluate(self, model, seed=0, n_targets=10, n=1000, n_elbo=2000):
+        """Figures at `n_targets` held-out task parameters (drawn from p(y) with their own seed): success rate,
+        gripper error, −ELBO of q(· | y) against p̃(· | y) (median), ms to draw n samples for a new y (median);
+        the checks no sample meets at any of the targets."""
+        rng = np.random.default_rng([int(np.sum(seed)), 2024])
+        T = self.target.temperature
+        self.target.temperature = 1.0
+        try:
+            Yh = self.sampler(n_targets, rng)
+            rows, unmet = [], None
+            for y in Yh:
+                t = time.perf_counter()
+                X = model.sample(y, n, rng)
+                ms = 1e3 * (time.perf_counter() - t)
+                ne = neg_elbo(model.at(y), self.at(y), n=n_elbo, rng=rng)
+                ok, per = self.success(X, y)
+                u = set(unmet_objectives(per))
+                unmet = u if unmet is None else unmet & u
+                rows.append((ok.mean(), self.gripper_error(X, y).mean(), ne.value, ms))
+        finally:
+            self.target.temperature = T
+        success, err, neg, ms = (np.array(c) for c in zip(*rows))
+        return {"heldout_targets": Yh.tolist(), "success_rate": float(success.mean()),
+                "gripper_error_mm": 1e3 * float(err.mean()), "neg_elbo_median": float(np.median(neg)),
+                "sample_ms_median": float(np.median(ms)), "unmet": sorted(unmet or ())}
 
     def fixed(self, y):
         """The problem at one task parameter y as an unconditional `pinvi.problems.Problem` (target `at(y)`,
-        checks on u alone), e.g. for `pinvi.seeding.seed_mixture` and the per-target reference fits."""
+        checks on u alone), e.g. for `pinvi.inference.seeding.seed_mixture` and the per-target reference fits."""
         target = self.at(y)
         Y = target.y
 
@@ -232,14 +214,14 @@ class ConditionalProblem:
             return lambda u: check(u, np.repeat(Y, len(u), axis=0))
         return Problem(f"{self.name}@y", self.robot, target, self.lower, self.upper,
                        {k: bound(c) for k, c in self.checks.items()}, f"{self.description}, at y = {Y[0].tolist()}",
-                       dict(self.info))
+                       dict(self.info), recipe=reference_recipe(self.name))
 
 
 def panda7c(std=0.01):
     r = load_robot("panda")
     lo, hi = PANDA7C_BOX
     g = Gaussian(0.5 * (lo + hi), std=std)
-    box, box_ok = _soft_box(r, 0.05)
+    box, box_ok = soft_box_term(r, 0.05)
     terms = [Term(FramePosition("panda_hand_tcp"), g, name="gripper"), box]
 
     def bind(Y):
@@ -249,7 +231,7 @@ def panda7c(std=0.01):
                               {"gripper": _position_check(std), "joint_limits": _fixed(box_ok)},
                               lambda Y: np.asarray(Y, float),
                               f"Franka Panda, panda_hand_tcp at y ~ U({lo.tolist()}, {hi.tolist()}) (σ {std}), "
-                              "soft joint box (σ 0.05)", ("x", "y", "z"))
+                              "soft joint box (σ 0.05)", ("x", "y", "z"), recipe=conditional_recipe("panda7c"))
 
 
 def talos34c():
@@ -264,13 +246,13 @@ def talos34c():
     target = Target(r, terms, name="talos34c", task_dim=3, bind=bind)
     checks = {k: _fixed(v) for k, v in checks.items()}
     checks["gripper"] = _position_check(0.02)
-    xlo, xhi = _talos_box(r)
+    xlo, xhi = talos_box(r)
     return ConditionalProblem("talos34c", r, target, BoxSampler(lo, hi), xlo, xhi, checks,
                               lambda Y: np.asarray(Y, float),
                               f"Talos, left gripper at y ~ U({lo.tolist()}, {hi.tolist()}) (σ 0.02), feet on their "
                               "targets, CoM in the support polygon", ("x", "y", "z"),
-                              {"right_arm": [r.tangent_index(f"arm_right_{i}_joint") for i in range(1, 8)],
-                               "seeding": talos_seeding(r, xlo, xhi)})
+                              {"right_arm": [r.tangent_index(f"arm_right_{i}_joint") for i in range(1, 8)]},
+                              recipe=conditional_recipe("talos34c"))
 
 
 def _rotation_check(std):
@@ -312,32 +294,47 @@ def talos34f(sole_std=0.01, rot_std=0.05, balance_std=0.01):
     checks["left_sole"] = lambda u, Y: np.linalg.norm(u - foot_targets(Y)[0], axis=1) / sole_std <= radius(3)
     checks["left_sole_rot"] = _rotation_check(rot_std)
     checks["balance"] = _hull_check(balance_std)
-    xlo, xhi = _talos_box(r)
+    xlo, xhi = talos_box(r)
     return ConditionalProblem("talos34f", r, target, BoxSampler(lo, hi), xlo, xhi, checks,
                               lambda Y: np.broadcast_to(TALOS_GRIPPER, (len(Y), 3)),
                               f"Talos, left sole target moved by (dx, dy, dyaw) ~ U({lo.tolist()}, {hi.tolist()}), "
                               "support polygon the hull of both target soles, left gripper at (0.1, 0.5, 1.0)",
                               ("dx", "dy", "dyaw"),
-                              {"support_at_zero": SUPPORT, "seeding": talos_seeding(r, xlo, xhi)})
+                              {"support_at_zero": SUPPORT}, recipe=conditional_recipe("talos34f"))
 
 
-PROBLEMS = {"panda7c": panda7c, "talos34c": talos34c, "talos34f": talos34f}
-
-# how to train q(x | y) on each problem (`problem.info["training"]`, read by `pinvi fit` and
-# scripts/conditional.py): K, steps, tasks per step, samples per task and component, the share of steps with the
-# score term, the whitened step size of the components (`fit_conditional`), the seeded gates' width
-# (`seed_conditional`). Chosen on 5-10 held-out targets of seed 0 (results/conditional/comparison.md).
+# how q(x | y) is trained on each problem: K, steps, tasks per step, samples per task and component, the share of the
+# budget with the score term, the whitened step size of the components, the seeded gates' width. Chosen on 5-10
+# held-out targets of seed 0 (results/conditional/comparison.md).
 TRAINING = {
-    "panda7c": dict(components=50, steps=2000, tasks=8, samples=4, score=0.3, lr=0.02, gate_width=0.6),
-    "talos34c": dict(components=50, steps=2000, tasks=8, samples=2, score=0.3, lr=0.01, gate_width=0.6),
-    "talos34f": dict(components=50, steps=2000, tasks=8, samples=2, score=0.3, lr=0.01, gate_width=0.6),
+    "panda7c": dict(samples=4, lr=0.02),
+    "talos34c": dict(samples=2, lr=0.01),
+    "talos34f": dict(samples=2, lr=0.01),
 }
 
 
-def make_problem(name, **options):
-    """Build a conditional problem by name (see PROBLEMS); its training settings are in info["training"]."""
-    if name not in PROBLEMS:
-        raise KeyError(f"unknown conditional problem {name!r}; problems: {', '.join(PROBLEMS)}")
-    problem = PROBLEMS[name](**options)
-    problem.info["training"] = dict(TRAINING[name])
-    return problem
+def conditional_recipe(name):
+    """Seeded start (`seed_conditional`: projected anchors, linear task response, local softmax gates of width
+    0.6; the Talos start box and pull on the Talos problems), whitened Adam re-whitened every step on (c, W, L)
+    (step 0.02 on Panda, 0.01 on Talos), 8 tasks a step, the score term over the first 30 % of the budget, gates
+    fixed over the first 20 %, factor repair above condition 1e8; K = 50, 2000 steps."""
+    t = TRAINING[name]
+    start = ConditionalSeededStart(gate_width=0.6, **(TALOS_START if name.startswith("talos") else {}))
+    lr = t["lr"]
+    return Recipe(components=50, family="conditional_gaussian", start=start,
+                  rule=WhitenedAdam(samples=t["samples"], score=0.3, lr={"c": lr, "W": lr, "chol_raw": lr}),
+                  steps=2000, tasks=8, weight_freeze=0.2, max_condition=1e8,
+                  note="held-out success panda7c 0.83, talos34c 0.75, talos34f 0.77 (results/conditional)")
+
+
+def reference_recipe(name):
+    """The per-target reference fit at one task parameter (`ConditionalProblem.fixed`): projected seeding (the
+    Talos start on the Talos problems), whitened Adam relative to the starting factors (S = 10; factors 0.05,
+    means 0.03, weights fixed), 1000 steps at T = 1."""
+    start = SeededStart(**(TALOS_START if name.startswith("talos") else {}))
+    return Recipe(components=50, start=start, steps=1000, weight_freeze=1.0,
+                  rule=WhitenedAdam(samples=10, rewhiten_every=0, lr={"means": 0.03, "chol_raw": 0.05, "logits": 0.0}),
+                  note="per-target reference of the conditional study")
+
+
+CONDITIONAL = {"panda7c": panda7c, "talos34c": talos34c, "talos34f": talos34f}

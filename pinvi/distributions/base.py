@@ -5,8 +5,8 @@ y ~ N(0, L_k L_kᵀ) (y = L_k η, η ~ N(0, I)):
 
     x = T_k(y),    log q_k(x) = log N(T_k⁻¹(x) | 0, L_k L_kᵀ)    (|det ∂T_k/∂y| = 1).
 
-For a Gaussian component T_k(y) = μ_k + y; for a banana component see `pinvi.mixtures.banana`.
-A subclass supplies the map (`_warp`), its inverse (`_unwarp`) and their vector-Jacobian products;
+For a Gaussian component T_k(y) = μ_k + y; for a banana component see `pinvi.distributions.banana`.
+A subclass supplies the map (`warp`), its inverse (`unwarp`) and their vector-Jacobian products;
 this class does the rest (weights, Cholesky factors, log-sum-exp, gradients, sampling, files).
 
 Parameters (`params`, a dict of unconstrained float arrays):
@@ -22,7 +22,7 @@ Parameters (`params`, a dict of unconstrained float arrays):
 (``p = m.params; p["means"] -= lr * g["means"]``), or rebinds a key to a new array of the same shape,
 or calls `set_params(new)`, which copies values into the same arrays. Every derived quantity
 (`weights`, `chol`, ...) is recomputed from `params` on access, so updates take effect immediately.
-`pinvi.elbo.neg_elbo_and_grad` returns gradients with exactly the keys and shapes of `params`.
+`pinvi.inference.objectives.neg_elbo_and_grad` returns gradients with exactly the keys and shapes of `params`.
 
 Files (`save` / `load`): an .npz with family ("gaussian" | "banana"), weights (K,), means (K, D),
 chol (K, D, D) lower-triangular with Σ_k = chol_k chol_kᵀ; bananas add kappa (K, D−1) and
@@ -33,9 +33,14 @@ Internally a batch of points is stored column-wise, (K, D, N), so that per-compo
 broadcast along the samples and the K triangular products are batched matrix products.
 """
 
+from abc import ABC, abstractmethod
+
 import numpy as np
+from scipy.special import log_softmax, logsumexp
 
 from ..errors import NonFiniteError, check_batch, check_finite
+from ..files import FileFormatError, save_npz
+from ..linalg import tri_inv
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 _CHUNK_ELEMENTS = 1 << 16          # K · rows · D entries per block of X (cache-sized intermediates) ...
@@ -43,22 +48,8 @@ _MIN_ROWS = 64                    # ... but at least this many rows (long inner 
 _METADATA_KEYS = ("problem", "seed", "q_ref")
 
 
-def log_softmax(logits):
-    a = np.asarray(logits, dtype=float)
-    m = np.max(a)
-    s = a - m
-    return s - np.log(np.sum(np.exp(s)))
-
-
-def _logsumexp0(A):
-    """Log-sum-exp over axis 0 of (K, N), safe when a column is all −inf. Returns (N,), and the shift."""
-    m = np.max(A, axis=0)
-    m = np.where(np.isfinite(m), m, 0.0)
-    with np.errstate(divide="ignore"):
-        return m + np.log(np.sum(np.exp(A - m), axis=0)), m
-
-
-def _check_metadata(metadata):
+def check_metadata(metadata):
+    """The metadata of a model file (problem str, seed int, q_ref 1-D array), checked; None entries dropped."""
     out = {}
     if metadata is None:
         return out
@@ -107,6 +98,49 @@ class ParameterStore:
                 raise ValueError(f"parameter {key!r} must have shape {self._params[key].shape}, got {value.shape}")
             self._params[key][...] = value
 
+    _STRUCTURE = ()              # attributes besides params and metadata that define a model (checkpoints)
+
+    def structure(self):
+        """The attributes besides `params` and `metadata` that define the model (`pinvi.distributions.io`)."""
+        return {k: getattr(self, k) for k in self._STRUCTURE}
+
+    @classmethod
+    def from_state(cls, structure, params, metadata):
+        """The model with these structure attributes, unconstrained params (copied as they are) and metadata."""
+        missing = [k for k in cls._STRUCTURE if k not in structure]
+        if missing:
+            raise ValueError(f"the {cls.family} model state lacks {missing}")
+        new = object.__new__(cls)
+        for k in cls._STRUCTURE:
+            v = structure[k]
+            setattr(new, k, str(v) if np.asarray(v).dtype.kind in "US" else np.array(v, dtype=float))
+        new._params = {k: np.array(v, dtype=float) for k, v in params.items()}
+        new.metadata = metadata
+        new.check_state()
+        return new
+
+    def check_state(self):
+        """Check that `params` has the family's keys with consistent shapes (ValueError otherwise)."""
+
+    def replace_params(self, new):
+        """Replace the parameter arrays by `new` (the same keys; the number of components may change, e.g. when
+        components are split); the model object stays the same."""
+        if set(new) != set(self._params):
+            raise ValueError(f"replace_params needs the keys {sorted(self._params)}, got {sorted(new)}")
+        old = self._params
+        self._params = {k: np.array(v, dtype=float) for k, v in new.items()}
+        try:
+            self.check_state()
+        except ValueError:
+            self._params = old
+            raise
+
+    def _halve_weight(self, k, src):
+        """Component k takes half of the weight of component src (log-weights: both get log w_src − log 2)."""
+        lg = self._params["logits"]
+        lg[src] -= np.log(2.0)
+        lg[k] = lg[src]
+
     def copy(self):
         """A copy with its own parameter arrays and metadata."""
         new = object.__new__(type(self))
@@ -116,16 +150,16 @@ class ParameterStore:
         return new
 
     def _write(self, path, fields, metadata):
-        """np.savez the family's `fields` plus self.metadata updated by `metadata` (checked keys)."""
+        """Write the family's `fields` plus self.metadata updated by `metadata` (checked keys) atomically."""
         meta = dict(self.metadata)
-        meta.update(_check_metadata(metadata))
+        meta.update(check_metadata(metadata))
         fields = dict(fields)
         for key, value in meta.items():
             fields[key] = np.asarray(value)
-        np.savez(path, **fields)
+        save_npz(path, fields)
 
     @staticmethod
-    def _read_metadata(data):
+    def read_metadata(data):
         """The metadata entries (problem str, seed int, q_ref array) of a loaded file's fields."""
         meta = {}
         for key in _METADATA_KEYS:
@@ -142,8 +176,15 @@ class ParameterStore:
                                      f"(the {self.family} mixture's own numbers went non-finite)")
 
 
-class Mixture(ParameterStore):
-    """Base class of the mixture families (do not instantiate directly)."""
+class Mixture(ParameterStore, ABC):
+    """Base class of the mixture families: the family protocol the objective and the update rules use.
+
+    A family supplies its component map (`warp`), the inverse (`unwarp`) and their vector-Jacobian products
+    (`warp_vjp`, `unwarp_vjp`), the per-component arrays they read (`component_arrays`) and its file fields
+    (`file_fields`, `family_fields`); this class does the rest. The public methods `factors`,
+    `component_columns`, `warp`, `warp_vjp`, `density_pass` and `raw_chol_grad` are what
+    `pinvi.inference.objectives` calls; nothing else of a family is used from outside.
+    """
 
     family = None
 
@@ -205,7 +246,7 @@ class Mixture(ParameterStore):
                 raise ValueError("covariance_type='diag' needs a diagonal chol; its lower triangle is not 0")
             params["log_std"] = np.log(diag).copy()
         self._params = params
-        self.metadata = _check_metadata(metadata)
+        self.metadata = check_metadata(metadata)
 
     # ------------------------------------------------------------------ parameters (see ParameterStore)
 
@@ -258,7 +299,7 @@ class Mixture(ParameterStore):
         L = self.chol
         return L @ L.transpose(0, 2, 1)
 
-    def _factors(self):
+    def factors(self):
         """(L, L⁻¹, log diag L) with L⁻¹ lower-triangular."""
         L = self.chol
         logd = self._log_diag()
@@ -268,11 +309,10 @@ class Mixture(ParameterStore):
             with np.errstate(over="ignore"):
                 Linv[:, np.arange(D), np.arange(D)] = np.exp(-logd)
         else:
-            with np.errstate(all="ignore"):
-                Linv = np.tril(np.linalg.inv(L))
+            Linv = tri_inv(L)
         return L, Linv, logd
 
-    def _raw_chol_grad(self, gL, L):
+    def raw_chol_grad(self, gL, L):
         """Chain a gradient wrt the lower triangle of L (K, D, D) to the unconstrained parameter."""
         D = self.dim
         gdiag = np.diagonal(gL, axis1=1, axis2=2) * np.diagonal(L, axis1=1, axis2=2)
@@ -286,39 +326,43 @@ class Mixture(ParameterStore):
     # Internally points are stored column-wise: a batch is (B, D, M) with B = K (one slab per
     # component) or 1, and per-component arrays are columns (K, D, 1) broadcasting along the samples
     # (or (1, D, M) when every sample has its own component, as in `sample`).
-    def _component_arrays(self):
+    def component_arrays(self):
         """Per-component arrays the warp needs: dict of arrays with leading dimension K."""
         return {"means": self._params["means"]}
 
-    def _warp(self, Y, P):
-        """x = T(y) for base points Y (B, D, M), P from `_P_cols`. Returns (X, cache for `_warp_vjp`)."""
+    @abstractmethod
+    def warp(self, Y, P):
+        """x = T(y) for base points Y (B, D, M), P from `component_columns`. Returns (X, cache for `warp_vjp`)."""
         raise NotImplementedError
 
-    def _warp_vjp(self, G, cache, P):
+    @abstractmethod
+    def warp_vjp(self, G, cache, P):
         """Given G = ∂ℓ/∂x (K, D, S): return (∂ℓ/∂y (K, D, S), dict of the gradients wrt the family's own
         parameters summed over the samples; 'means' excluded: its gradient is Σ_s G)."""
         raise NotImplementedError
 
-    def _unwarp(self, XT, P, Linv):
+    @abstractmethod
+    def unwarp(self, XT, P, Linv):
         """z = L_k⁻¹ T_k⁻¹(x) for every component: XT (D, N), P columns (K, D, 1), Linv (K, D, D).
-        Returns (Z (K, D, N), cache for `_unwarp_vjp`)."""
+        Returns (Z (K, D, N), cache for `unwarp_vjp`)."""
         raise NotImplementedError
 
-    def _unwarp_vjp(self, Gy, cache, P, wn=None):
+    @abstractmethod
+    def unwarp_vjp(self, Gy, cache, P, wn=None):
         """Given Gy = ∂ℓ/∂y (K, D, N) at fixed x (y = T_k⁻¹(x)): return (Σ_k ∂ℓ/∂x through component k,
         (D, N); and, if per-sample weights wn (N,) are given, the dict of Σ_n wn ∂ℓ/∂λ_k through T_k⁻¹
         for 'means' and the family's own parameters, else None)."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ densities
-    def _P_cols(self):
+    def component_columns(self):
         return {k: v.reshape(v.shape[0], int(np.prod(v.shape[1:])), 1)
-                for k, v in self._component_arrays().items()}
+                for k, v in self.component_arrays().items()}
 
     def _comp_terms(self, XT, factors, P):
         """log q_j(x_n) (K, N) for XT (D, N), with z = L⁻¹ y (K, D, N) and the unwarp cache."""
         L, Linv, logd = factors
-        Z, ucache = self._unwarp(XT, P, Linv)
+        Z, ucache = self.unwarp(XT, P, Linv)
         lq = (-0.5 * self.dim * LOG_2PI - logd.sum(1))[:, None] - 0.5 * np.einsum("kdn,kdn->kn", Z, Z)
         return lq, Z, ucache
 
@@ -328,7 +372,7 @@ class Mixture(ParameterStore):
         size = max(_MIN_ROWS, elements // max(1, self.n_components * self.dim))
         return [slice(i, min(N, i + size)) for i in range(0, N, size)]
 
-    def _density_pass(self, X, factors, P, grad=True, wn=None):
+    def density_pass(self, X, factors, P, grad=True, wn=None):
         """log q(x_n) (N,) and, if grad, ∇_x log q (N, D); if per-sample weights wn (N,) are given, also
         the score sums Σ_n wn ∂ log q(x_n)/∂λ at fixed x, as (c, gL, family) with c_j = Σ_n wn r_nj
         (the logits' part is c − π Σ wn), gL (K, D, D) the part wrt L at fixed y, and the dict of the
@@ -349,7 +393,7 @@ class Mixture(ParameterStore):
         for sl in self._chunks(N):
             lq, Z, uc = self._comp_terms(XT[:, sl], factors, P)
             A = lw[:, None] + lq
-            v, _ = _logsumexp0(A)
+            v = logsumexp(A, axis=0)
             log_q[sl] = v
             if not grad:
                 continue
@@ -357,7 +401,7 @@ class Mixture(ParameterStore):
             Gh = LinvT @ Z
             Gh *= -R[:, None, :]                                  # r_nj ∂ log q_j(x_n)/∂y
             w = None if wn is None else wn[sl]
-            gx[:, sl], sc = self._unwarp_vjp(Gh, uc, P, w)
+            gx[:, sl], sc = self.unwarp_vjp(Gh, uc, P, w)
             if wn is not None:
                 c += R @ w
                 Z *= w                                            # Z is not needed unweighted any more
@@ -372,7 +416,7 @@ class Mixture(ParameterStore):
     def component_log_prob(self, X):
         """log q_k(x_n) without the weights, (N, K)."""
         X = check_batch("X", X, self.dim)
-        factors, P = self._factors(), self._P_cols()
+        factors, P = self.factors(), self.component_columns()
         out = np.empty((X.shape[0], self.n_components))
         with np.errstate(over="ignore", invalid="ignore"):
             for sl in self._chunks(X.shape[0]):
@@ -383,19 +427,19 @@ class Mixture(ParameterStore):
         """log q(x_n) = logsumexp_k (log π_k + log q_k(x_n)), (N,)."""
         X = check_batch("X", X, self.dim)
         with np.errstate(over="ignore", invalid="ignore"):
-            return self._density_pass(X, self._factors(), self._P_cols(), grad=False)[0]
+            return self.density_pass(X, self.factors(), self.component_columns(), grad=False)[0]
 
     def predict_proba(self, X):
         """Responsibilities π_k q_k(x_n) / q(x_n), (N, K)."""
         A = self.component_log_prob(X).T + self.log_weights[:, None]
-        lse = _logsumexp0(A)[0]
+        lse = logsumexp(A, axis=0)
         return np.exp(A - lse).T
 
     def log_prob_and_grad(self, X):
         """(log q(x_n) (N,), ∂ log q / ∂x (N, D))."""
         X = check_batch("X", X, self.dim)
         with np.errstate(over="ignore", invalid="ignore"):
-            v, g, _ = self._density_pass(X, self._factors(), self._P_cols())
+            v, g, _ = self.density_pass(X, self.factors(), self.component_columns())
         return v, g
 
     # ------------------------------------------------------------------ sampling
@@ -406,7 +450,7 @@ class Mixture(ParameterStore):
         if eta.ndim != 3 or eta.shape[0] != K or eta.shape[2] != D:
             raise ValueError(f"eta must have shape ({K}, S, {D}), got {eta.shape}")
         Y = self.chol @ eta.transpose(0, 2, 1)
-        return self._warp(Y, self._P_cols())[0].transpose(0, 2, 1)
+        return self.warp(Y, self.component_columns())[0].transpose(0, 2, 1)
 
     def sample(self, n, rng=None, return_labels=False):
         """n samples x ~ q, (n, D); with return_labels=True also the component of each, (n,) int."""
@@ -428,13 +472,13 @@ class Mixture(ParameterStore):
             for k in np.flatnonzero(counts):
                 idx = order[bounds[k]:bounds[k + 1]]
                 Y[idx] = eta[idx] @ L[k].T
-        comp = self._component_arrays()
+        comp = self.component_arrays()
         P = {k: v[labels].reshape(n, int(np.prod(v.shape[1:]))).T[None] for k, v in comp.items()}
-        X = self._warp(Y.T[None], P)[0][0].T
+        X = self.warp(Y.T[None], P)[0][0].T
         return (X, labels) if return_labels else X
 
     # ------------------------------------------------------------------ files
-    def _family_fields(self):
+    def family_fields(self):
         return {}
 
     def save(self, path, metadata=None):
@@ -444,30 +488,67 @@ class Mixture(ParameterStore):
         `metadata` entries are merged over `self.metadata`."""
         fields = {"family": np.array(self.family), "weights": self.weights, "means": self.means.copy(),
                   "chol": self.chol}
-        fields.update(self._family_fields())
+        fields.update(self.family_fields())
         if self.covariance_type == "diag":
             fields["covariance_type"] = np.array("diag")
         self._write(path, fields, metadata)
 
     @classmethod
     def load(cls, path):
-        """Read a file written by `save` (any family through `Mixture.load` / `pinvi.mixtures.load`)."""
-        from . import FAMILIES
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-        if "family" not in data:
-            raise ValueError(f"{path} has no 'family' field: not a pinvi mixture file")
-        family = str(data["family"])
-        if family not in FAMILIES:
-            raise ValueError(f"{path}: unknown mixture family {family!r} (known: {list(FAMILIES)})")
-        target_cls = FAMILIES[family]
-        if cls is not Mixture and cls is not target_cls:
-            raise ValueError(f"{path} holds a {family} mixture, not a {cls.family} one")
-        meta = cls._read_metadata(data)
+        """Read a file written by `save`; see `pinvi.distributions.io.load` (any family) for the checks."""
+        from .io import load
+        model = load(path)
+        if cls is not Mixture and not isinstance(model, cls):
+            raise FileFormatError(f"model file {str(path)!r} holds a {model.family} model, not a {cls.family} one")
+        return model
+
+    _STRUCTURE = ("covariance_type",)
+    weight_keys = ("logits",)
+    location_keys = ("means",)
+
+    def relocate(self, rows, sources, X, Y=None):
+        """Move components `rows` to the points X (one per row), each with the factor and family parameters of
+        the component `sources[i]` that drew X[i] and half of its weight (`pinvi.inference.hooks.Reseed`)."""
+        p = self._params
+        for k, src, x in zip(np.asarray(rows, int), np.asarray(sources, int), np.asarray(X, float)):
+            p["means"][k] = x
+            for key in p:
+                if key not in ("means", "logits"):
+                    p[key][k] = p[key][src]
+            self._halve_weight(k, src)
+
+    @classmethod
+    def required_fields(cls, data):
+        """The fields a file of this family must have."""
+        return ("weights", "means", "chol") + tuple(cls.file_fields)
+
+    def check_state(self):
+        p = self._params
+        if "means" not in p or "logits" not in p or p["means"].ndim != 2:
+            raise ValueError("the state lacks means (K, D) or logits")
+        K, D = p["means"].shape
+        need = {"logits": (K,), "means": (K, D)}
+        need.update({"chol_raw": (K, D, D)} if self.covariance_type == "full" else {"log_std": (K, D)})
+        need.update(self.family_shapes(K, D))
+        for key, shape in need.items():
+            if key not in p or p[key].shape != shape:
+                raise ValueError(f"parameter {key!r} must have shape {shape}, got "
+                                 f"{None if key not in p else p[key].shape}")
+        extra = set(p) - set(need)
+        if extra:
+            raise ValueError(f"unknown parameters {sorted(extra)} for a {self.family} mixture")
+
+    def family_shapes(self, K, D):
+        """Shapes of the family's own parameters."""
+        return {}
+
+    @classmethod
+    def from_fields(cls, data):
+        """The mixture described by the fields of its file (see `save`); ValueError on inconsistent fields."""
         cov = str(data["covariance_type"]) if "covariance_type" in data else "full"
-        kwargs = {k: data[k] for k in target_cls._file_fields}
-        return target_cls(means=data["means"], chol=data["chol"], weights=data["weights"],
-                          covariance_type=cov, metadata=meta, **kwargs)
+        kwargs = {k: data[k] for k in cls.file_fields}
+        return cls(means=data["means"], chol=data["chol"], weights=data["weights"], covariance_type=cov,
+                   metadata=cls.read_metadata(data), **kwargs)
 
     def __repr__(self):
         return (f"{type(self).__name__}(n_components={self.n_components}, dim={self.dim}, "

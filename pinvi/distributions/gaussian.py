@@ -13,11 +13,11 @@ class GaussianMixture(Mixture):
                     covariance_type="full" | "diag", metadata=None)
 
     params: logits (K,), means (K, D), chol_raw (K, D, D) ["full"] or log_std (K, D) ["diag"];
-    see `pinvi.mixtures.base` for their meaning and how to update them.
+    see `pinvi.distributions.base` for their meaning and how to update them.
     """
 
     family = "gaussian"
-    _file_fields = ()
+    file_fields = ()
 
     @classmethod
     def from_covariances(cls, means, covariances, **kwargs):
@@ -29,18 +29,18 @@ class GaussianMixture(Mixture):
             raise ValueError(f"covariances must be symmetric positive definite ({e})") from None
         return cls(means, chol=chol, **kwargs)
 
-    def _warp(self, Y, P):
+    def warp(self, Y, P):
         return P["means"] + Y, None
 
-    def _warp_vjp(self, G, cache, P):
+    def warp_vjp(self, G, cache, P):
         return G, {}
 
-    def _unwarp(self, XT, P, Linv):
+    def unwarp(self, XT, P, Linv):
         Z = Linv @ XT
         Z -= Linv @ P["means"]
         return Z, None
 
-    def _unwarp_vjp(self, Gy, cache, P, wn=None):
+    def unwarp_vjp(self, Gy, cache, P, wn=None):
         gx = Gy.sum(0)
         if wn is None:
             return gx, None

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from pinvi.robots import Tangent  # noqa: F401  (re-exported: the chart derivative dq/dx)
+from pinvi.robot.robot import Tangent  # noqa: F401  (re-exported: the chart derivative dq/dx)
 
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED

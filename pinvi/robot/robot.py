@@ -19,10 +19,24 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from pinvi import lie
+from pinvi.robot import lie
 from pinvi.errors import check_batch
 
 _DATA_PACKAGE = "pinvi.robot_files"
+
+
+def robot_files():
+    """The folder of the robot files shipped with pinvi: the installed data package `pinvi.robot_files`, or,
+    when pinvi is imported from a source checkout that was not installed (`python -m pytest` in the tree), the
+    checkout's top-level `robots/` folder that the package is built from."""
+    try:
+        return importlib.resources.files(_DATA_PACKAGE)
+    except ModuleNotFoundError:
+        source = Path(__file__).resolve().parents[2] / "robots"
+        if (source / "__init__.py").is_file():
+            return source
+        raise RuntimeError("pinvi's robot files are missing: neither the package pinvi.robot_files nor a source "
+                           f"checkout's robots/ folder ({source}) was found; reinstall pinvi") from None
 
 
 def erd_share_dir():
@@ -44,7 +58,7 @@ def _resolve(path):
     if path.startswith("erd:"):
         p = erd_share_dir() / "example-robot-data" / "robots" / path[4:]
     elif path.startswith("pinvi:"):
-        p = Path(str(importlib.resources.files(_DATA_PACKAGE).joinpath(path[6:])))
+        p = Path(str(robot_files().joinpath(path[6:])))
     else:
         p = Path(path)
     if not p.is_file():
@@ -54,7 +68,7 @@ def _resolve(path):
 
 def builtin_robots():
     """Names of the robots shipped with pinvi (one JSON spec each in the data package)."""
-    files = importlib.resources.files(_DATA_PACKAGE).iterdir()
+    files = robot_files().iterdir()
     return sorted(f.name[:-5] for f in files if f.name.endswith(".json"))
 
 
@@ -63,7 +77,7 @@ def load_robot(name):
     names = builtin_robots()
     if name not in names:
         raise KeyError(f"unknown robot {name!r}; built-in robots: {', '.join(names)}")
-    spec = json.loads(importlib.resources.files(_DATA_PACKAGE).joinpath(name + ".json").read_text())
+    spec = json.loads(robot_files().joinpath(name + ".json").read_text())
     return Robot.from_urdf(
         _resolve(spec["urdf"]), srdf=_resolve(spec.get("srdf")), free_flyer=spec.get("free_flyer", False),
         lock=spec.get("lock", ()), lock_at=spec.get("lock_at"), reference=spec.get("reference"),

@@ -49,7 +49,7 @@ class BananaMixture(Mixture):
     """
 
     family = "banana"
-    _file_fields = ("kappa", "bend_axis")
+    file_fields = ("kappa", "bend_axis")
 
     def __init__(self, means, chol=None, weights=None, logits=None, kappa=None, bend_axis=None,
                  covariance_type="full", metadata=None):
@@ -124,13 +124,16 @@ class BananaMixture(Mixture):
         uhat, _ = self._unit_axes()
         return np.eye(self.dim)[0] - 2.0 * uhat[:, :1] * uhat
 
-    def _family_fields(self):
+    def family_fields(self):
         return {"kappa": self.kappa.copy(), "bend_axis": self.bend_axis.copy()}
+
+    def family_shapes(self, K, D):
+        return {"kappa": (K, D - 1), "bend_axis": (K, D)}
 
     # --- maps and their vector-Jacobian products -------------------------------------------
     # With d = U e₀ and U U = I, the forward map is x = μ + y + δ(w) d with w = U y, δ(w) = Σ κ_i w_i²,
     # and its inverse is y = a − δ(v) d with a = x − μ, v = U a (f⁻¹ and f share w_i = v_i for i ≥ 1).
-    # Points are columns: Y, X, A are (B, D, M); P holds columns (K, D, 1) (see Mixture._P_cols).
+    # Points are columns: Y, X, A are (B, D, M); P holds columns (K, D, 1) (see Mixture.component_columns).
     @staticmethod
     def _axis_grad(P, a0, H, B, sH, sB):
         """∂/∂u of a0ᵀ U e₀ + Σ_n H_nᵀ U B_n, given a0 (K, D), H, B (K, D, N) and their dots with û
@@ -148,14 +151,14 @@ class BananaMixture(Mixture):
         t -= uh * np.sum(uh * t, axis=1, keepdims=True)
         return -2.0 * P["inv_norm"].reshape(-1, 1) * t
 
-    def _component_arrays(self):
+    def component_arrays(self):
         uhat, inv_norm = self._unit_axes()
         d = -2.0 * uhat[:, :1] * uhat
         d[:, 0] += 1.0
         return {"means": self._params["means"], "uhat": uhat, "kappa": self._params["kappa"],
                 "dir": d, "inv_norm": inv_norm}
 
-    def _warp(self, Y, P):
+    def warp(self, Y, P):
         uh, kap = P["uhat"], P["kappa"]
         s = _dot(uh, Y)
         W1 = Y[:, 1:] - 2.0 * uh[:, 1:] * s                      # (U y) on coordinates ≥ 1
@@ -163,7 +166,7 @@ class BananaMixture(Mixture):
         X = P["means"] + Y + P["dir"] * delta
         return X, (Y, W1, s, delta)
 
-    def _warp_vjp(self, G, cache, P):
+    def warp_vjp(self, G, cache, P):
         Y, W1, s, delta = cache
         uh, kap = P["uhat"], P["kappa"]
         gd = _dot(P["dir"], G)                                   # G·d (K, 1, S)
@@ -175,7 +178,7 @@ class BananaMixture(Mixture):
         g_u = self._axis_grad(P, _sum_cols(G, delta), H, Y, sH, s)
         return Gy, {"kappa": g_kappa, "bend_axis": g_u}
 
-    def _unwarp(self, XT, P, Linv):
+    def unwarp(self, XT, P, Linv):
         # a = x − μ, s = û·a, v₁: = (U a)_{≥1} = a_{≥1} − 2 û_{≥1} s, δ = Σ κ_i v_i², y = a − δ d,
         # z = L⁻¹ y = L⁻¹ x − L⁻¹ μ − (L⁻¹ d) δ  (a and y are never formed)
         mu, uh, kap = P["means"], P["uhat"], P["kappa"]
@@ -188,7 +191,7 @@ class BananaMixture(Mixture):
         Z -= (Linv @ P["dir"]) * delta
         return Z, (XT, V1, V1sq, s, delta)
 
-    def _unwarp_vjp(self, Gy, cache, P, wn=None):
+    def unwarp_vjp(self, Gy, cache, P, wn=None):
         # ∂ℓ/∂a = g − U h with h = (g·d) ∇_v δ = (0, 2 (g·d) κ ⊙ v₁) (component-wise, not formed)
         XT, V1, V1sq, s, delta = cache
         mu, uh, kap = P["means"], P["uhat"], P["kappa"]

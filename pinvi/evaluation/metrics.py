@@ -4,7 +4,7 @@
   midpoints of a box (line2d: 512 × 512 on [−π, π]²).
 * ``defensive_is``, ``defensive_is_seeds``: the same by defensive importance sampling restricted to a box
   (panda7), in log space so that p̃ ≈ exp(−40000) does not underflow.
-* ``neg_elbo``: E_q[log q − log p̃] and the entropy E_q[−log q], with standard errors.
+* the −ELBO from fresh samples is the objective's own estimate: `pinvi.inference.objectives.neg_elbo`.
 * ``planar4_modes``: modes found and mass per goal.
 * ``success_mask``, ``success_rate``, ``success_rates``, ``mahalanobis_radius``, ``normal_cdf_margin``,
   ``rotation_angle_radius``: success of samples.
@@ -18,13 +18,14 @@ Log values may be −inf (zero density) but not NaN or +inf (NonFiniteError).
 """
 
 import warnings
-from typing import NamedTuple
 
 import numpy as np
+from scipy.special import logsumexp
 from scipy.stats import chi2, norm
 from scipy.stats.qmc import Sobol
 
 from pinvi.errors import NonFiniteError, check_finite
+from pinvi.linalg import solve_lower
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -58,14 +59,9 @@ def _eval_chunks(f, X, name, chunk):
 
 
 def _lse(a):
-    """log Σ exp(a); −inf for an empty or all −inf array, without warnings."""
+    """log Σ exp(a) over all entries (scipy): −inf for an empty or all −inf array."""
     a = np.asarray(a, dtype=float).reshape(-1)
-    if a.size == 0:
-        return -np.inf
-    mx = np.max(a)
-    if mx == -np.inf:
-        return -np.inf
-    return float(mx + np.log(np.sum(np.exp(a - mx))))
+    return float(logsumexp(a)) if a.size else -np.inf
 
 
 def _box(lo, hi, name="box"):
@@ -246,40 +242,6 @@ def defensive_is_seeds(log_target, q, lo, hi, seeds=(0, 1, 2, 3), n=2 ** 20, chu
         out[f"{key}_mean"] = float(np.mean(vals))
         out[f"{key}_std"] = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
     return out
-
-
-# ---------------------------------------------------------------------------------------------- −ELBO
-class NegElbo(NamedTuple):
-    """−ELBO = E_q[log q − log p̃] and the entropy H = E_q[−log q], with standard errors (std / √n)."""
-    value: float
-    stderr: float
-    entropy: float
-    entropy_stderr: float
-    n: int
-
-
-def neg_elbo(q, target, n=10000, rng=None, chunk=65536):
-    """Monte Carlo −ELBO E_q[log q − log p̃] from n fresh samples of q, with its standard error.
-
-    ``target``: object with ``log_prob`` (or a callable). The benchmarks require n ≥ 10 000 (the default).
-    Returns ``NegElbo(value, stderr, entropy, entropy_stderr, n)``; stderr = sample std (ddof = 1) / √n.
-    Raises NonFiniteError if log p̃ or log q is −inf at a sample (the −ELBO would be +inf).
-    """
-    n = int(n)
-    if n < 2:
-        raise ValueError(f"n must be at least 2, got {n}")
-    chunk = _chunk(chunk)
-    rng = _rng(rng)
-    f_p = _logpdf(target, "target")
-    X = np.asarray(q.sample(n, rng), dtype=float)
-    if X.ndim != 2 or len(X) != n:
-        raise ValueError(f"q.sample({n}, rng) must return shape ({n}, D), got {X.shape}")
-    X = check_finite("q.sample", X)
-    lq = check_finite("q.log_prob", _eval_chunks(q.log_prob, X, "q.log_prob", chunk))
-    lp = check_finite("target.log_prob", _eval_chunks(f_p, X, "target.log_prob", chunk))
-    d = lq - lp
-    return NegElbo(float(np.mean(d)), float(np.std(d, ddof=1) / np.sqrt(n)),
-                   float(-np.mean(lq)), float(np.std(lq, ddof=1) / np.sqrt(n)), n)
 
 
 # ---------------------------------------------------------------------------------------------- planar4
@@ -480,7 +442,7 @@ def log_gaussian_overlap(means, covs=None, *, chols=None):
         except np.linalg.LinAlgError as e:
             raise ValueError(f"Σ_{k} + Σ_l is not positive definite for some l ≥ {k}: check covs/chols") from e
         diff = (means[k] - means[k:])[..., None]                  # (K − k, D, 1)
-        z = np.linalg.solve(L, diff)[..., 0]
+        z = solve_lower(L, diff)[..., 0]
         logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)
         row = -0.5 * np.sum(z * z, axis=1) - 0.5 * logdet - 0.5 * D * LOG_2PI
         out[k, k:] = row

@@ -11,7 +11,7 @@ component k's reparameterised map being x = W_k y + c_k + L_k η, η ~ N(0, I). 
 Internal coordinates. The task parameter enters through ỹ = (y − y_shift) / y_scale (fixed per model, e.g.
 the centre and half-width of the training box), so that every parameter is O(1) for the optimiser. The
 constructor, the files and the properties `W`, `c`, `gate_A`, ... are in plain y units; only `params` (what
-the optimiser and `pinvi.conditional` work on) is in ỹ units:
+the optimiser and `pinvi.inference.conditional` work on) is in ỹ units:
 
 - ``logits`` (K,): the gates' offsets b̃_k (softmax) or log π_k (gaussian);
 - ``gate_A`` (K, dy) (softmax): the slopes ã_k, score_k = b̃_k + ã_kᵀ ỹ;
@@ -20,7 +20,7 @@ the optimiser and `pinvi.conditional` work on) is in ỹ units:
 - ``W`` (K, D, dy), ``c`` (K, D): the component means W̃_k ỹ + c̃_k;
 - ``chol_raw`` (K, D, D): L_k's strict lower triangle, and log diag(L_k) on the diagonal (upper ignored).
 
-`params` is the live storage (an optimiser updates it in place, as for `pinvi.mixtures.GaussianMixture`);
+`params` is the live storage (an optimiser updates it in place, as for `pinvi.distributions.GaussianMixture`);
 everything else is recomputed from it on access.
 
 File format (`save` / `load`, an .npz; plain y units, so the file is usable without pinvi):
@@ -36,76 +36,18 @@ File format (`save` / `load`, an .npz; plain y units, so the file is usable with
 """
 
 import numpy as np
+from scipy.special import log_softmax, logsumexp
 
-from ..errors import NonFiniteError, check_batch, check_finite
-from .base import LOG_2PI, ParameterStore, _check_metadata, _logsumexp0
+from ..errors import check_batch, check_finite
+from ..files import FileFormatError
+from ..linalg import chol_from_raw, chol_raw_from, chol_raw_grad, tri_inv
+from .base import LOG_2PI, ParameterStore, check_metadata
 from .gaussian import GaussianMixture
 
 GATES = ("softmax", "gaussian")
 GATE_KEYS = ("logits", "gate_A", "gate_means", "gate_chol_raw")
 _CHUNK_ELEMENTS = 1 << 17         # K · D · rows entries per block of rows
 _MIN_ROWS = 64
-
-
-def _log_softmax_rows(A):
-    """Row-wise log-softmax of (N, K) finite scores."""
-    m = np.max(A, axis=1, keepdims=True)
-    s = A - m
-    return s - np.log(np.sum(np.exp(s), axis=1, keepdims=True))
-
-
-def _raw_from_chol(L, name):
-    """Check a lower-triangular factor with a positive diagonal (K, d, d); return the raw form (log diag)."""
-    L = check_finite(name, L)
-    d = L.shape[-1]
-    iu = np.triu_indices(d, 1)
-    if np.any(L[:, iu[0], iu[1]] != 0.0):
-        raise ValueError(f"{name} must be lower-triangular; its upper triangle is not 0")
-    diag = np.diagonal(L, axis1=1, axis2=2)
-    if np.any(diag <= 0):
-        k, i = np.argwhere(diag <= 0)[0]
-        raise ValueError(f"{name}[{k}] has a non-positive diagonal entry {name}[{k}, {i}, {i}] = {diag[k, i]}: "
-                         "a Cholesky factor needs a positive diagonal")
-    raw = np.tril(L, -1).copy()
-    raw[:, np.arange(d), np.arange(d)] = np.log(diag)
-    return raw
-
-
-def _chol_from_raw(raw):
-    d = raw.shape[-1]
-    L = np.tril(raw, -1)
-    with np.errstate(over="ignore"):
-        L[:, np.arange(d), np.arange(d)] = np.exp(np.diagonal(raw, axis1=1, axis2=2))
-    return L
-
-
-def _raw_grad(gL, L):
-    """Chain a gradient wrt the lower triangle of L to its raw form (log diagonal)."""
-    d = L.shape[-1]
-    g = np.tril(gL, -1)
-    g[:, np.arange(d), np.arange(d)] = np.diagonal(gL, axis1=1, axis2=2) * np.diagonal(L, axis1=1, axis2=2)
-    return g
-
-
-def _tri_inv(L, what="chol"):
-    """Inverses of lower-triangular factors (K, d, d). A factor that LU calls singular (an ill-conditioned
-    triangle) is inverted by triangular substitution instead; NonFiniteError if that overflows."""
-    with np.errstate(all="ignore"):
-        try:
-            return np.tril(np.linalg.inv(L))
-        except np.linalg.LinAlgError:
-            from scipy.linalg import solve_triangular
-            eye = np.eye(L.shape[-1])
-            out = np.empty_like(L)
-            for k in range(len(L)):
-                try:
-                    out[k] = np.tril(np.linalg.inv(L[k]))
-                except np.linalg.LinAlgError:
-                    out[k] = solve_triangular(L[k], eye, lower=True, check_finite=False)
-                    if not np.all(np.isfinite(out[k])):
-                        raise NonFiniteError(f"the factor {what}[{k}] is numerically singular (its inverse "
-                                             "overflows); the conditional mixture's parameters diverged") from None
-            return out
 
 
 class ConditionalGaussianMixture(ParameterStore):
@@ -188,15 +130,15 @@ class ConditionalGaussianMixture(ParameterStore):
                 np.asarray(check_finite("gate_chol", gate_chol), float)
             if S.shape != (K, dy, dy):
                 raise ValueError(f"gate_chol must have shape ({K}, {dy}, {dy}), got {S.shape}")
-            _raw_from_chol(S, "gate_chol")
+            chol_raw_from(S, "gate_chol")
             params["logits"] = np.array(logits, dtype=float)
             params["gate_means"] = (np.asarray(m, float) - shift) / scale
-            params["gate_chol_raw"] = _raw_from_chol(S / scale[None, :, None], "gate_chol")
+            params["gate_chol_raw"] = chol_raw_from(S / scale[None, :, None], "gate_chol")
         params["W"] = W * scale
         params["c"] = c + W @ shift
-        params["chol_raw"] = _raw_from_chol(chol, "chol")
+        params["chol_raw"] = chol_raw_from(chol, "chol")
         self._params = params
-        self.metadata = _check_metadata(metadata)
+        self.metadata = check_metadata(metadata)
 
     # ------------------------------------------------------------------ parameters
     # `params` (in normalised ỹ units, see the module docstring), get_params, set_params: ParameterStore
@@ -225,7 +167,7 @@ class ConditionalGaussianMixture(ParameterStore):
     @property
     def chol(self):
         """Component Cholesky factors L_k (K, D, D)."""
-        return _chol_from_raw(self._params["chol_raw"])
+        return chol_from_raw(self._params["chol_raw"])
 
     @property
     def covariances(self):
@@ -250,11 +192,11 @@ class ConditionalGaussianMixture(ParameterStore):
             return {"gate_A": A, "gate_b": p["logits"] - A @ s}
         w = np.exp(p["logits"] - np.max(p["logits"]))
         return {"gate_weights": w / w.sum(), "gate_means": s + sc * p["gate_means"],
-                "gate_chol": sc[None, :, None] * _chol_from_raw(p["gate_chol_raw"])}
+                "gate_chol": sc[None, :, None] * chol_from_raw(p["gate_chol_raw"])}
 
-    def _factors(self):
+    def factors(self):
         L = self.chol
-        return L, _tri_inv(L), np.diagonal(self._params["chol_raw"], axis1=1, axis2=2)
+        return L, tri_inv(L), np.diagonal(self._params["chol_raw"], axis1=1, axis2=2)
 
     # ------------------------------------------------------------------ task parameters and gates
     def check_y(self, y, n=None, name="y"):
@@ -273,20 +215,20 @@ class ConditionalGaussianMixture(ParameterStore):
         """ỹ = (y − y_shift) / y_scale."""
         return (Y - self.y_shift) / self.y_scale
 
-    def _gate_scores(self, Yt):
+    def gate_scores(self, Yt):
         """Unnormalised log-gates g (N, K) at normalised task parameters Yt (N, dy), and a cache."""
         p = self._params
         if self.gate == "softmax":
             return p["logits"] + Yt @ p["gate_A"].T, None
-        S = _chol_from_raw(p["gate_chol_raw"])
-        Sinv = _tri_inv(S, "gate_chol")
+        S = chol_from_raw(p["gate_chol_raw"])
+        Sinv = tri_inv(S, "gate_chol")
         dy = self.task_dim
         Zg = np.einsum("kab,nkb->nka", Sinv, Yt[:, None, :] - p["gate_means"][None])
         logd = np.diagonal(p["gate_chol_raw"], axis1=1, axis2=2).sum(1)
         g = p["logits"] - logd - 0.5 * dy * LOG_2PI - 0.5 * np.einsum("nka,nka->nk", Zg, Zg)
         return g, (S, Sinv, Zg)
 
-    def _gate_vjp(self, Gg, Yt, cache):
+    def gate_vjp(self, Gg, Yt, cache):
         """Chain ∂ℓ/∂g (N, K) to the gates' parameters: dict."""
         if self.gate == "softmax":
             return {"logits": Gg.sum(0), "gate_A": Gg.T @ Yt}
@@ -296,25 +238,25 @@ class ConditionalGaussianMixture(ParameterStore):
         gS = np.einsum("nk,nka,nkb->kab", Gg, U, Zg)                  # Σ_n G (S⁻ᵀ z zᵀ − diag(1/S))
         dy = self.task_dim
         gS[:, np.arange(dy), np.arange(dy)] -= Gg.sum(0)[:, None] / np.diagonal(S, axis1=1, axis2=2)
-        return {"logits": Gg.sum(0), "gate_means": gm, "gate_chol_raw": _raw_grad(gS, S)}
+        return {"logits": Gg.sum(0), "gate_means": gm, "gate_chol_raw": chol_raw_grad(gS, S)}
 
     def log_gates(self, y):
         """log h_k(y) (N, K)."""
         Y = self.check_y(y)
-        return _log_softmax_rows(self._gate_scores(self.normalise(Y))[0])
+        return log_softmax(self.gate_scores(self.normalise(Y))[0], axis=1)
 
     def gates(self, y):
         """h_k(y) (N, K), rows summing to one."""
         return np.exp(self.log_gates(y))
 
-    def _means(self, Yt):
+    def means_at(self, Yt):
         """Component means at normalised task parameters: (N, K, D)."""
         p = self._params
         return np.einsum("kde,ne->nkd", p["W"], Yt) + p["c"][None]
 
     def component_means(self, y):
         """W_k y + c_k (N, K, D)."""
-        return self._means(self.normalise(self.check_y(y)))
+        return self.means_at(self.normalise(self.check_y(y)))
 
     def at(self, y):
         """The Gaussian mixture q(· | y) at one task parameter y (dy,), as a `GaussianMixture`."""
@@ -322,15 +264,15 @@ class ConditionalGaussianMixture(ParameterStore):
         if Y.shape[0] != 1:
             raise ValueError(f"at() takes one task parameter, got {Y.shape[0]} rows")
         Yt = self.normalise(Y)
-        lh = _log_softmax_rows(self._gate_scores(Yt)[0])[0]
-        return GaussianMixture(self._means(Yt)[0], chol=self.chol, logits=lh, metadata=dict(self.metadata))
+        lh = log_softmax(self.gate_scores(Yt)[0], axis=1)[0]
+        return GaussianMixture(self.means_at(Yt)[0], chol=self.chol, logits=lh, metadata=dict(self.metadata))
 
     # ------------------------------------------------------------------ densities
     def _chunks(self, N):
         size = max(_MIN_ROWS, _CHUNK_ELEMENTS // max(1, self.n_components * self.dim))
         return [slice(i, min(N, i + size)) for i in range(0, N, size)]
 
-    def _density_pass(self, X, Yt_u, idx, logh_u, factors, grad=True, wn=None):
+    def density_pass(self, X, Yt_u, idx, logh_u, factors, grad=True, wn=None):
         """log q(x_m | y_idx[m]) (M,) and ∇_x (M, D) for rows X (M, D) whose task parameters are the rows
         idx (M,) of Yt_u (U, dy) (normalised), with log-gates logh_u (U, K).
 
@@ -343,7 +285,7 @@ class ConditionalGaussianMixture(ParameterStore):
         U = Yt_u.shape[0]
         few = U * K * D <= _CHUNK_ELEMENTS                                 # few tasks: their means once
         if few:
-            LinvMu = np.einsum("kab,ukb->kau", Linv, self._means(Yt_u))   # (K, D, U)
+            LinvMu = np.einsum("kab,ukb->kau", Linv, self.means_at(Yt_u))   # (K, D, U)
         const = (-0.5 * D * LOG_2PI - logd.sum(1))[:, None]
         XT = np.ascontiguousarray(X.T)
         LinvT = np.ascontiguousarray(Linv.transpose(0, 2, 1))
@@ -357,10 +299,10 @@ class ConditionalGaussianMixture(ParameterStore):
         for sl in self._chunks(M):
             ix = idx[sl]
             Z = Linv @ XT[:, sl]
-            Z -= LinvMu[:, :, ix] if few else np.einsum("kab,mkb->kam", Linv, self._means(Yt_u[ix]))
+            Z -= LinvMu[:, :, ix] if few else np.einsum("kab,mkb->kam", Linv, self.means_at(Yt_u[ix]))
             lq = const - 0.5 * np.einsum("kdn,kdn->kn", Z, Z)
             A = logh_u[ix].T + lq
-            v, _ = _logsumexp0(A)
+            v = logsumexp(A, axis=0)
             log_q[sl] = v
             if not grad:
                 continue
@@ -395,30 +337,30 @@ class ConditionalGaussianMixture(ParameterStore):
         Y = self.check_y(y, n=X.shape[0])
         Yt = self.normalise(Y)
         idx = np.zeros(X.shape[0], dtype=int) if Y.shape[0] == 1 else np.arange(X.shape[0])
-        logh = _log_softmax_rows(self._gate_scores(Yt)[0])
+        logh = log_softmax(self.gate_scores(Yt)[0], axis=1)
         return X, Yt, idx, logh
 
     def log_prob(self, x, y):
         """log q(x_n | y_n) (N,); y: one task parameter (dy,) for all rows, or one per row (N, dy)."""
         X, Yt, idx, logh = self._prepare(x, y)
         with np.errstate(over="ignore", invalid="ignore"):
-            return self._density_pass(X, Yt, idx, logh, self._factors(), grad=False)[0]
+            return self.density_pass(X, Yt, idx, logh, self.factors(), grad=False)[0]
 
     def log_prob_and_grad(self, x, y):
         """(log q(x_n | y_n) (N,), ∂ log q / ∂x (N, D))."""
         X, Yt, idx, logh = self._prepare(x, y)
         with np.errstate(over="ignore", invalid="ignore"):
-            v, g, _ = self._density_pass(X, Yt, idx, logh, self._factors())
+            v, g, _ = self.density_pass(X, Yt, idx, logh, self.factors())
         return v, g
 
     def predict_proba(self, x, y):
         """Responsibilities h_k(y) q_k(x | y) / q(x | y) (N, K)."""
         X, Yt, idx, logh = self._prepare(x, y)
-        L, Linv, logd = self._factors()
-        Mu = self._means(Yt)[idx]                                         # (N, K, D)
+        L, Linv, logd = self.factors()
+        Mu = self.means_at(Yt)[idx]                                         # (N, K, D)
         Z = np.einsum("kab,nkb->nka", Linv, X[:, None, :] - Mu)
         A = logh[idx] - logd.sum(1) - 0.5 * np.einsum("nka,nka->nk", Z, Z)
-        return np.exp(_log_softmax_rows(A))
+        return np.exp(log_softmax(A, axis=1))
 
     # ------------------------------------------------------------------ sampling
     def sample(self, y, n, rng=None, return_labels=False):
@@ -432,8 +374,8 @@ class ConditionalGaussianMixture(ParameterStore):
         n = int(n)
         K, D = self.n_components, self.dim
         Yt = self.normalise(Y)
-        H = np.exp(_log_softmax_rows(self._gate_scores(Yt)[0]))
-        Mu = self._means(Yt)
+        H = np.exp(log_softmax(self.gate_scores(Yt)[0], axis=1))
+        Mu = self.means_at(Yt)
         L = self.chol
         out = np.empty((Y.shape[0], n, D))
         labels = np.empty((Y.shape[0], n), dtype=int)
@@ -465,25 +407,67 @@ class ConditionalGaussianMixture(ParameterStore):
 
     @classmethod
     def load(cls, path):
-        """Read a file written by `save`."""
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-        if "family" not in data:
-            raise ValueError(f"{path} has no 'family' field: not a pinvi mixture file")
-        if str(data["family"]) != cls.family:
-            raise ValueError(f"{path} holds a {str(data['family'])!r} mixture, not a {cls.family!r} one "
-                             "(use pinvi.mixtures.load for unconditional mixtures)")
-        missing = [k for k in ("gate", "W", "c", "chol", "y_shift", "y_scale") if k not in data]
-        if missing:
-            raise ValueError(f"{path} lacks the fields {missing} of a conditional_gaussian file")
+        """Read a file written by `save` (checked: `pinvi.distributions.io.load`)."""
+        from .io import load
+        model = load(path)
+        if not isinstance(model, cls):
+            raise FileFormatError(f"model file {str(path)!r} holds a {model.family!r} model, not a {cls.family!r} one "
+                                  "(use pinvi.distributions.load for any family)")
+        return model
+
+    _STRUCTURE = ("gate", "y_shift", "y_scale")
+    location_keys = ("c", "W")
+
+    @property
+    def weight_keys(self):
+        return tuple(self.gate_keys)
+
+    def relocate(self, rows, sources, X, Y=None):
+        """Move components `rows` to the points X at task parameters Y (one each): c_k = x − W_src ỹ with the
+        slopes, factor and gates of the component `sources[i]` that drew X[i], a Gaussian gate centred at ỹ, and
+        half of the source's gate mass (`pinvi.inference.hooks.Reseed`)."""
+        p = self._params
+        Yt = self.normalise(self.check_y(Y))
+        for k, src, x, yt in zip(np.asarray(rows, int), np.asarray(sources, int), np.asarray(X, float), Yt):
+            for key in p:
+                if key not in ("c", "logits"):
+                    p[key][k] = p[key][src]
+            p["c"][k] = x - p["W"][src] @ yt
+            if "gate_means" in p:
+                p["gate_means"][k] = yt
+            self._halve_weight(k, src)
+
+    @staticmethod
+    def required_fields(data):
+        gate = str(data.get("gate", "softmax"))
+        gates = ("gate_A", "gate_b") if gate == "softmax" else ("gate_weights", "gate_means", "gate_chol")
+        return ("gate", "W", "c", "chol", "y_shift", "y_scale") + gates
+
+    @classmethod
+    def from_fields(cls, data):
         gate = str(data["gate"])
+        if gate not in GATES:
+            raise ValueError(f"gate must be one of {GATES}, got {gate!r}")
         keys = ("gate_A", "gate_b") if gate == "softmax" else ("gate_weights", "gate_means", "gate_chol")
-        for k in keys:
-            if k not in data:
-                raise ValueError(f"{path} lacks the field {k!r} of {gate} gates")
-        meta = cls._read_metadata(data)
         return cls(data["c"], W=data["W"], chol=data["chol"], gate=gate, y_shift=data["y_shift"],
-                   y_scale=data["y_scale"], metadata=meta, **{k: data[k] for k in keys})
+                   y_scale=data["y_scale"], metadata=cls.read_metadata(data), **{k: data[k] for k in keys})
+
+    def check_state(self):
+        if self.gate not in GATES:
+            raise ValueError(f"gate must be one of {GATES}, got {self.gate!r}")
+        p = self._params
+        if "c" not in p or "W" not in p or p["c"].ndim != 2 or p["W"].ndim != 3:
+            raise ValueError("the state lacks c (K, D) or W (K, D, dy)")
+        K, D = p["c"].shape
+        dy = p["W"].shape[2]
+        need = {"logits": (K,), "c": (K, D), "W": (K, D, dy), "chol_raw": (K, D, D)}
+        need.update({"gate_A": (K, dy)} if self.gate == "softmax" else {"gate_means": (K, dy),
+                                                                        "gate_chol_raw": (K, dy, dy)})
+        for key, shape in need.items():
+            if key not in p or p[key].shape != shape:
+                raise ValueError(f"parameter {key!r} must have shape {shape}")
+        if self.y_shift.shape != (dy,) or self.y_scale.shape != (dy,):
+            raise ValueError(f"y_shift and y_scale must have shape ({dy},)")
 
     def __repr__(self):
         return (f"{type(self).__name__}(n_components={self.n_components}, dim={self.dim}, "

@@ -1,0 +1,1 @@
+"""Evaluation: the benchmark metrics (`metrics`) and the HMC baseline sampler (`hmc`)."""

@@ -1,0 +1,51 @@
+"""The benchmark problems by name (the shared benchmark definitions), each with its success checks, its tested
+recipe (`problem.recipe`, what `pinvi.solve` and `pinvi fit` use) and its figures (`problem.evaluate`).
+
+    make_problem("talos34")           # a Problem: robot, target, box, checks, recipe
+    make_problem("talos34f")          # a ConditionalProblem: target p̃(x | y), task sampler p(y), ...
+    PROBLEMS                          # name -> builder; `describe(name)` a one-line description
+
+Unconditional: line2d, planar4, panda7, talos34, bimanual5, ik_projection, hierarchy, obstacles
+(`pinvi.problems.benchmarks`); conditional: panda7c, talos34c, talos34f (`pinvi.problems.conditional`).
+"""
+
+from pinvi.problems.base import (CDF_MARGIN, Problem, box_check, gaussian_check, radius, rotation_check,
+                                 soft_box_term, unmet_objectives)
+from pinvi.problems.benchmarks import (BENCHMARKS, HIERARCHY_GRIPPER, LEFT_SOLE, PLANAR4_GOALS, PLANAR4_PRIOR_STD,
+                                       RIGHT_SOLE, SUPPORT, TALOS_GRIPPER, TALOS_START, talos34_terms, talos_box)
+from pinvi.problems.conditional import CONDITIONAL, ConditionalProblem
+
+PROBLEMS = {**BENCHMARKS, **CONDITIONAL}
+
+# one line per problem for `pinvi problems` and `pinvi fit --help` (dimension nv and what it is)
+DESCRIPTIONS = {
+    "line2d": (2, "2-DoF planar arm, end-effector on a line (Table I)"),
+    "planar4": (10, "10-link planar arm, four goals (VIPS / gmmvi Planar4)"),
+    "panda7": (7, "Franka Panda, gripper position (Table II)"),
+    "talos34": (34, "Talos humanoid: left gripper target, feet fixed, balance"),
+    "bimanual5": (5, "5-DoF planar bimanual robot, both hands on targets"),
+    "ik_projection": (2, "line2d through two IK steps (fig:ik_001)"),
+    "hierarchy": (34, "Talos, soles projected by IK, Uni-Gauss secondary gripper (fig:COM_secondary)"),
+    "obstacles": (7, "panda7 with a sphere obstacle (coal distances)"),
+    "panda7c": (7, "q(x | y): Panda gripper target y in a box (conditional)"),
+    "talos34c": (34, "q(x | y): Talos left-gripper target y in a box (conditional)"),
+    "talos34f": (34, "q(x | y): Talos left-foot placement y = (dx, dy, dyaw) (conditional)"),
+}
+
+__all__ = ["PROBLEMS", "DESCRIPTIONS", "make_problem", "describe", "Problem", "ConditionalProblem", "CDF_MARGIN",
+           "radius", "gaussian_check", "rotation_check", "box_check", "soft_box_term", "unmet_objectives",
+           "talos34_terms", "talos_box", "TALOS_START", "LEFT_SOLE", "RIGHT_SOLE", "SUPPORT", "TALOS_GRIPPER",
+           "HIERARCHY_GRIPPER", "PLANAR4_GOALS", "PLANAR4_PRIOR_STD"]
+
+
+def make_problem(name, **options):
+    """Build a problem by name (see PROBLEMS); options go to its builder (e.g. bimanual5(targets=...))."""
+    if name not in PROBLEMS:
+        raise KeyError(f"unknown problem {name!r}; problems: {', '.join(PROBLEMS)}")
+    return PROBLEMS[name](**options)
+
+
+def describe(name):
+    """'name (nv D): what it is'."""
+    nv, text = DESCRIPTIONS[name]
+    return f"{name} (nv {nv}): {text}"

@@ -17,7 +17,7 @@ import numpy as np
 
 from pinvi.inference.adam import Adam
 from pinvi.inference.objectives import neg_elbo_and_grad
-from pinvi.inference.starts import initial_mixture
+from pinvi.inference.starts import box_mixture
 from pinvi.distributions import BananaMixture, GaussianMixture
 from pinvi.problems import make_problem
 
@@ -62,7 +62,7 @@ def main(argv=None):
     for name, K, S in (("line2d", 20, 100), ("panda7", 100, 20), ("talos34", 50, 20)):
         p = make_problem(name)
         for family in ("gaussian", "banana"):
-            q, _ = initial_mixture(p, K, family, seed=0, scale=0.02)
+            q, _ = box_mixture(p.target, p.lower, p.upper, K, family, seed=0, scale=0.02)
             total, tt = time_steps(q, p.target, S, args.repeats, rng)
             r = dict(problem=name, family=family, K=K, D=p.dim, S=S, step_ms=total * 1e3, target_ms=tt * 1e3,
                      mixture_ms=(total - tt) * 1e3)

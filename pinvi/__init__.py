@@ -15,7 +15,7 @@ __all__ = ["solve", "make_problem", "load", "__version__"]
 
 def __getattr__(name):
     if name == "solve":
-        from pinvi.inference.solve import solve
+        from pinvi.inference.solver import solve
         return solve
     if name == "make_problem":
         from pinvi.problems import make_problem

@@ -160,7 +160,7 @@ def _summary(report):
 
 def run_fit(args, out=None):
     from pinvi.files import FolderLock, FolderLockedError, FileFormatError, atomic_write_text
-    from pinvi.inference.solve import plan, solve
+    from pinvi.inference.solver import plan, solve
     from pinvi.problems import PROBLEMS, make_problem
 
     out = out or sys.stderr
@@ -198,10 +198,15 @@ def run_fit(args, out=None):
         result.save_history(folder / "history.csv")
         atomic_write_text(folder / "metrics.json", json.dumps(report, indent=2, default=_json_default) + "\n")
         written = ["model.npz", "metrics.json", "history.csv"]
-        if not conditional and result.steps > 0:
+        if not conditional:
+            from pinvi.errors import NonFiniteError
             from pinvi.figures import fit_figure
-            fit_figure(problem, model, result.history, folder / "figure.png", seed=args.seed)
-            written.append("figure.png")
+            try:
+                with np.errstate(all="ignore"):
+                    fit_figure(problem, model, result.history, folder / "figure.png", seed=args.seed)
+                written.append("figure.png")
+            except (NonFiniteError, ValueError, np.linalg.LinAlgError) as exc:
+                print(f"pinvi fit: figure.png not written: {exc}", file=out)
         print(f"pinvi fit {args.problem}: done in {report['seconds']:.1f} s ({result.evaluations} evaluations): "
               f"{_summary(report)}; wrote {', '.join(written)} to {folder}", file=out, flush=True)
         if result.stopped:

@@ -1,7 +1,7 @@
 """Shared helpers of the robot study scripts (ik_projection, nullspace, hierarchy, obstacles).
 
-Output folders and tables (CSV + markdown), progress lines on stderr, a fit wrapper that counts the
-initialisation's evaluations and the seconds, one-pass sample evaluation (log p̃, per-expert success and
+Output folders and tables (CSV + markdown), progress lines on stderr, `fit` (`pinvi.solve` with the study's
+overrides and a log line), one-pass sample evaluation (log p̃, per-expert success and
 the −ELBO / importance-sampling log Z from the same samples), forward kinematics of batches, and robot
 drawings: planar chains (2-D) and skeletons from Pinocchio joint placements (3-D).
 """
@@ -93,19 +93,17 @@ def command_line(script, argv):
 # ------------------------------------------------------------------------------------------ fitting
 
 
-def fit_mixture(target, mixture, *, steps, samples, seed, init_evaluations=0, init_seconds=0.0, label="",
-                verbose=False, **kw):
-    """pinvi.inference.loop.fit with a progress line; returns (FitResult, seconds incl. initialisation, evaluations)."""
-    from pinvi.inference.loop import fit
+def fit(problem, *, label="", verbose=False, **overrides):
+    """`pinvi.solve` on the problem (its recipe, with the study's overrides; None values keep the recipe's) with
+    one log line before and after; returns the Result (its seconds and evaluations include the start's)."""
+    from pinvi import solve
 
-    log(f"[{label}] fit: K = {mixture.n_components} {mixture.family}, {steps} steps, S = {samples}")
-    res = fit(target, mixture, steps=steps, samples=samples, seed=seed, evaluations_offset=init_evaluations,
-              progress=verbose, **kw)
-    secs = init_seconds + res.seconds
+    log(f"[{label}] fit: {problem.name}" + "".join(f", {k} {v}" for k, v in overrides.items() if v is not None))
+    res = solve(problem, progress=verbose, evaluate=False, **overrides)
     h = res.history["neg_elbo"]
-    log(f"[{label}] done in {secs:.1f} s, {res.evaluations} evaluations, final batch −ELBO "
+    log(f"[{label}] done in {res.seconds:.1f} s, {res.evaluations} evaluations, final batch −ELBO "
         f"{h[-1] if h else float('nan'):.3f}" + (f" ({res.stopped})" if res.stopped else ""))
-    return res, secs, res.evaluations
+    return res
 
 
 def evaluate_samples(problem, X, chunk=2000):
@@ -136,16 +134,6 @@ def sample_report(problem, q, n, seed, chunk=2000):
     return X, {"neg_elbo": float(np.mean(d)), "neg_elbo_stderr": float(np.std(d, ddof=1) / np.sqrt(n)),
                "entropy": float(-np.mean(lq)), "log_z_is": float(m + np.log(np.mean(ww))),
                "ess": float(ww.sum() ** 2 / np.sum(ww ** 2)), "lp": lp, "lq": lq, "per": per}
-
-
-def initial_gaussians(means, scale):
-    """A Gaussian mixture with the given means and isotropic Cholesky factors scale·I (scale scalar or (D,))."""
-    from pinvi.distributions import GaussianMixture
-
-    means = np.atleast_2d(np.asarray(means, float))
-    K, D = means.shape
-    L = np.broadcast_to(np.diag(np.broadcast_to(np.asarray(scale, float), (D,))), (K, D, D)).copy()
-    return GaussianMixture(means, chol=L)
 
 
 # ------------------------------------------------------------------------------------------ kinematics

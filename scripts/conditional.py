@@ -25,18 +25,17 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from pinvi.evaluation import metrics
-from pinvi.inference.conditional import fit_conditional, initial_conditional
-from pinvi.inference.conditional_seeding import seed_conditional
+from pinvi import solve
 from pinvi.distributions.conditional import ConditionalGaussianMixture
-from pinvi.problems.conditional import TRAINING, make_problem
+from pinvi.evaluation import metrics
+from pinvi.inference.objectives import neg_elbo
+from pinvi.problems import make_problem
 
-# training settings: `problem.info["training"]` (pinvi.problems.conditional.TRAINING); here the per-target
-# reference fits (steps, samples per component) and the CI-sized quick run
-FULL = {name: dict(TRAINING[name], ref_steps=1000, ref_samples=10) for name in TRAINING}
-REF_LR_MEANS = 0.03                 # refine's step size on the whitened means, for the reference fits
-QUICK = {name: dict(FULL[name], components=8, steps=40, tasks=2, samples=1, score=1.0, lr=0.01, ref_steps=30,
-                   ref_samples=2) for name in FULL}
+# the training and the per-target references are the problems' recipes (`problem.recipe`, and
+# `problem.fixed(y).recipe`); the full study runs them as they are, the CI-sized quick run shortens them
+FULL = {"components": None, "steps": None, "tasks": None, "samples": None, "score": None, "ref_steps": None,
+        "ref_samples": None}
+QUICK = dict(components=8, steps=40, tasks=2, samples=1, score=1.0, ref_steps=30, ref_samples=2)
 
 
 def parser():
@@ -44,16 +43,15 @@ def parser():
     ap.add_argument("--out", default="conditional-out", help="output folder (default: conditional-out)")
     ap.add_argument("--quick", action="store_true", help="CI smoke run: K = 8, few steps, 3 held-out targets")
     ap.add_argument("--problems", default="panda7c,talos34c,talos34f", help="comma-separated problem names")
-    ap.add_argument("--components", "-K", type=int, help="K (default 50; 8 with --quick)")
-    ap.add_argument("--steps", type=int, help="conditional training steps (default per problem)")
-    ap.add_argument("--tasks", type=int, help="task parameters drawn per step")
-    ap.add_argument("--samples", type=int, help="samples per task and component")
-    ap.add_argument("--score", type=float, help="fraction of the steps with the score term (default per problem)")
-    ap.add_argument("--gate", choices=["softmax", "gaussian"], default="softmax")
-    ap.add_argument("--init", choices=["seeded", "box"], default="seeded",
-                    help="seeded: `pinvi.inference.conditional_seeding` and whitened steps (default); box: Sobol offsets, "
-                         "zero slopes, uniform gates and plain Adam steps (the first version)")
-    ap.add_argument("--lr", type=float, help="whitened step size on the components (default per problem)")
+    ap.add_argument("--components", "-K", type=int, help="K (default: the recipe's 50; 8 with --quick)")
+    ap.add_argument("--steps", type=int, help="conditional training steps (default: the recipe's)")
+    ap.add_argument("--tasks", type=int, help="task parameters drawn per step (default: the recipe's)")
+    ap.add_argument("--samples", type=int, help="samples per task and component (default: the recipe's)")
+    ap.add_argument("--score", type=float, help="fraction of the steps with the score term (default: the recipe's)")
+    ap.add_argument("--gate", choices=["softmax", "gaussian"], help="the gates (default: the recipe's softmax)")
+    ap.add_argument("--init", choices=["seeded", "box"],
+                    help="box: Sobol offsets, zero slopes, uniform gates and plain Adam steps with re-seeding (the "
+                         "first version) instead of the recipe's seeded start and whitened steps")
     ap.add_argument("--heldout", type=int, help="held-out targets (default 50; 3 with --quick)")
     ap.add_argument("--reference", type=int, help="held-out targets that also get a per-target Gaussian mixture "
                     "(default: all held-out targets; 1 with --quick)")
@@ -86,7 +84,7 @@ def evaluate(problem, sampler_of, y, rng, n_elbo):
     ok, per = problem.success(X, y)
     err = problem.gripper_error(X, y)
     try:
-        ne = metrics.neg_elbo(q, problem.at(y), n=n_elbo, rng=rng)
+        ne = neg_elbo(q, problem.at(y), n=n_elbo, rng=rng)
         ne_value, ne_se = ne.value, ne.stderr
     except (ValueError, np.linalg.LinAlgError) as exc:          # reported as NaN, the run goes on
         print(f"   −ELBO at y = {np.round(y, 3).tolist()} failed: {exc}", file=sys.stderr)
@@ -98,16 +96,11 @@ def evaluate(problem, sampler_of, y, rng, n_elbo):
 
 
 def reference_fit(problem, y, K, steps, samples, seed):
-    """A Gaussian mixture with K components fitted to the single target y by the best unconditional pipeline
-    for these robots: `pinvi.inference.seeding.seed_mixture` (projected Sobol starts, Laplace covariances; the problem's
-    seeding options) then `pinvi.inference.seeding.refine` (whitened VI at T = 1, S = samples, Adam 0.05 on the factors
-    and REF_LR_MEANS on the means, cosine decay). Returns (mixture, seconds, evaluations)."""
-    from pinvi.inference.seeding import refine, seed_mixture
-    fixed = problem.fixed(y)
-    t = time.perf_counter()
-    q, ev = seed_mixture(fixed, K, "gaussian", seed=seed, **problem.info.get("seeding", {}))
-    r = refine(fixed.target, q, steps, samples=samples, lr=0.05, lr_means=REF_LR_MEANS, seed=seed)
-    return q, time.perf_counter() - t, ev + r["evaluations"]
+    """A Gaussian mixture with K components fitted to the single target y with the reference recipe of the problem
+    (`problem.fixed(y).recipe`: projected seeding, whitened Adam at T = 1). Returns (mixture, seconds, evaluations)."""
+    r = solve(problem.fixed(y), components=K, steps=steps, samples=samples, seed=seed, progress=False,
+              evaluate=False)
+    return r.model, r.seconds, r.evaluations
 
 
 def references(problem, Yh, n_ref, K, settings, args, folder, log):
@@ -116,8 +109,10 @@ def references(problem, Yh, n_ref, K, settings, args, folder, log):
     if n_ref == 0:
         return []
     path, meta_path = folder / "reference.csv", folder / "reference.json"
-    meta = {"K": K, "seed": args.seed, "steps": settings["ref_steps"], "samples": settings["ref_samples"],
-            "lr_means": REF_LR_MEANS, "elbo_samples": args.elbo_samples or (1000 if args.quick else 10000)}
+    meta = {"K": K, "seed": args.seed, "recipe": problem.fixed(Yh[0]).recipe.override(
+                components=K, steps=settings["ref_steps"], samples=settings["ref_samples"]).describe(),
+            "elbo_samples": args.elbo_samples or (1000 if args.quick else 10000)}
+    meta = json.loads(json.dumps(meta))
     rows = []
     if path.exists() and meta_path.exists() and json.loads(meta_path.read_text()) == meta:
         with open(path) as f:
@@ -228,11 +223,12 @@ def figure(problem, model, Ys, path, seed=0, n=25):
 
 # ------------------------------------------------------------------------------------------ one problem
 def run_problem(name, args, out, log):
-    settings = dict((QUICK if args.quick else FULL)[name])
-    for key in ("steps", "tasks", "samples", "score", "lr", "ref_steps", "ref_samples"):
+    settings = dict(QUICK if args.quick else FULL)
+    for key in ("steps", "tasks", "samples", "score", "ref_steps", "ref_samples"):
         if getattr(args, key) is not None:
             settings[key] = getattr(args, key)
-    K = args.components or settings["components"]
+    problem = make_problem(name)
+    K = args.components or settings["components"] or problem.recipe.components
     n_held = args.heldout or (3 if args.quick else 50)
     n_ref = n_held if args.reference is None and not args.quick else (args.reference if args.reference is not None
                                                                       else 1)
@@ -240,9 +236,8 @@ def run_problem(name, args, out, log):
     n_elbo = args.elbo_samples or (1000 if args.quick else 10000)
     folder = out / name
     folder.mkdir(parents=True, exist_ok=True)
-    problem = make_problem(name)
-    print(f"== {name}: K = {K}, {settings['steps']} steps, {settings['tasks']} tasks x {settings['samples']} "
-          f"samples per component a step, gate {args.gate}, seed {args.seed}", file=log, flush=True)
+    print(f"== {name}: K = {K}, recipe {problem.recipe.summary()}; overrides "
+          f"{ {k: v for k, v in settings.items() if v is not None} }, seed {args.seed}", file=log, flush=True)
 
     rng_held = np.random.default_rng([args.seed, 2024])    # held-out targets: a stream never drawn in training
     Yh = problem.sampler(n_held, rng_held)
@@ -253,26 +248,18 @@ def run_problem(name, args, out, log):
         model = ConditionalGaussianMixture.load(folder / "model.npz")
         K = model.n_components
         hist = np.genfromtxt(folder / "history.csv", delimiter=",", names=True)
-        r = SimpleNamespace(steps=int(hist["step"][-1]) + 1, evaluations=int(hist["evaluations"][-1]),
-                            seconds=float(hist["seconds"][-1]), stopped=None,
-                            history={"repaired": hist["repaired"] if "repaired" in hist.dtype.names else []})
+        r = SimpleNamespace(steps=int(hist["step"][-1]), evaluations=int(hist["evaluations"][-1]),
+                            seconds=float(hist["seconds"][-1]), stopped=None, settings={"recipe": {}},
+                            history={"changed": hist["changed"] if "changed" in hist.dtype.names else []})
     else:
-        t0 = time.perf_counter()
-        if args.init == "seeded":
-            model, ev0 = seed_conditional(problem, K, seed=args.seed, gate=args.gate, gate_width=settings["gate_width"],
-                                          **problem.info.get("seeding", {}))
-            lr, reseed = {"c": settings["lr"], "W": settings["lr"], "chol_raw": settings["lr"]}, 0
-        else:
-            model, ev0 = initial_conditional(problem.lower, problem.upper, K, problem.sampler, seed=args.seed,
-                                             gate=args.gate), 0
-            lr, reseed = None, 50
-        seed_seconds = time.perf_counter() - t0
-        r = fit_conditional(problem.target, model, problem.sampler, steps=settings["steps"], tasks=settings["tasks"],
-                            samples=settings["samples"], score=float(settings["score"]), seed=args.seed, lr=lr,
-                            whitened=args.init == "seeded", reseed_every=reseed, evaluations_offset=ev0,
-                            progress=not args.quiet, progress_every=30.0,
-                            checkpoint=folder / "checkpoint.npz", resume=args.resume, out=log)
-        r.seconds += seed_seconds
+        over = {"components": K, "steps": settings["steps"], "tasks": settings["tasks"], "samples": settings["samples"],
+                "score": settings["score"], "gate": args.gate}
+        if args.init == "box":                            # the first version: a box start and plain Adam steps
+            over.update(start="box", rule="adam", reseed_every=50)
+            over["samples"] = over["samples"] or problem.recipe.rule.samples
+        r = solve(problem, seed=args.seed, progress=not args.quiet, out=log, checkpoint=folder / "checkpoint.npz",
+                  resume=args.resume, evaluate=False, **over)
+        model = r.model
         model.save(folder / "model.npz", metadata={"problem": name, "seed": args.seed, "q_ref": problem.robot.q_ref})
         r.save_history(folder / "history.csv")
     train_seconds = r.seconds
@@ -303,13 +290,14 @@ def run_problem(name, args, out, log):
         figure(problem, model, Yh[:3], folder / "figure.png", seed=args.seed)
 
     col = lambda k, sub=None: np.array([row[k] for row in (rows if sub is None else rows[:sub]) if k in row], float)
+    recipe = r.settings["recipe"]
     summary = {
-        "problem": name, "K": K, "gate": args.gate, "seed": args.seed, "steps": r.steps,
-        "tasks_per_step": settings["tasks"], "samples_per_component": settings["samples"],
-        "score_fraction": float(settings["score"]), "init": args.init,
-        "lr": settings["lr"] if args.init == "seeded" else "plain defaults",
+        "problem": name, "K": K, "gate": recipe.get("gate"), "seed": args.seed, "steps": r.steps,
+        "tasks_per_step": recipe.get("tasks"), "samples_per_component": recipe.get("samples"),
+        "score_fraction": recipe.get("score"), "init": recipe.get("start"), "rule": recipe.get("rule"),
+        "lr": json.dumps(recipe.get("lr")),
         "train_evaluations": r.evaluations, "train_seconds": train_seconds, "stopped": r.stopped or "",
-        "repaired_factors": int(np.sum(r.history.get("repaired", []))),
+        "repaired_factors": int(np.sum(r.history.get("changed", []))),
         "heldout": n_held, "success": float(np.mean(col("cond_success"))),
         "gripper_error_mm": 1e3 * float(np.mean(col("cond_gripper_error"))),
         "neg_elbo_median": float(np.nanmedian(col("cond_neg_elbo"))),
@@ -329,7 +317,8 @@ def run_problem(name, args, out, log):
             "ref_spread": _mean(col("ref_spread")),
             "ref_seconds_per_target": float(np.mean(col("ref_seconds"))),
             "ref_evaluations_per_target": float(np.mean(col("ref_evaluations"))),
-            "ref_steps": settings["ref_steps"], "ref_samples": settings["ref_samples"],
+            "ref_steps": settings["ref_steps"] or problem.fixed(Yh[0]).recipe.steps,
+            "ref_samples": settings["ref_samples"] or problem.fixed(Yh[0]).recipe.rule.samples,
         })
     (folder / "summary.json").write_text(json.dumps(summary, indent=2))
     print("   " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in summary.items()),
@@ -373,9 +362,10 @@ def main(argv=None):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     names = [n.strip() for n in args.problems.split(",") if n.strip()]
+    from pinvi.problems import CONDITIONAL
     for n in names:
-        if n not in FULL:
-            print(f"conditional.py: unknown problem {n!r}; problems: {', '.join(FULL)}", file=sys.stderr)
+        if n not in CONDITIONAL:
+            print(f"conditional.py: unknown problem {n!r}; problems: {', '.join(CONDITIONAL)}", file=sys.stderr)
             return 2
     summaries = []
     for n in names:

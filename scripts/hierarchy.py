@@ -16,9 +16,10 @@ says; a lower bound) and, for comparison, by importance sampling with the fitted
 The predicted share of samples of p̃_UG meeting all objectives is Σ_c mass_c · share_all(fit c), compared
 with (b)'s share.
 
-Initialisation: `pinvi.inference.seeding.seed_mixture` (projected Sobol starts with Laplace covariances; counted) on
-(a)'s target for (a) and on the abandoned target for the abandoned fit; (b) starts from half of each set of
-seeds (components in both modes, equal weights), so that the fit itself decides their weights.
+Fits: `pinvi.solve` with the hierarchy recipe (projected seeding with Laplace covariances, counted; plain Adam
+with small steps) on each of the three targets; on (b) the recipe seeds half of the components with the gripper
+objective met and half with it abandoned (the Uni-Gauss expert's two parts: components in both modes, equal
+weights), so that the fit itself decides their weights.
 
 Table (table.csv / table.md): per fit the share of samples meeting the primary objectives
 (problem.info["primary"]: soles, sole rotations, balance, joint limits) and the share meeting all (plus the
@@ -36,8 +37,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-FULL = dict(components=8, steps=400, samples=10, eval_samples=10000, n_draw=15, lr=0.005)
-QUICK = dict(components=4, steps=30, samples=4, eval_samples=400, n_draw=6, lr=0.005)
+FULL = dict(components=None, steps=None, samples=None, eval_samples=10000, n_draw=15)
+QUICK = dict(components=4, steps=30, samples=4, eval_samples=400, n_draw=6)
 COLUMNS = ["case", "share_primary", "share_all", "share_gripper", "neg_elbo", "neg_elbo_stderr", "log_z_is",
            "ess", "weight_at_gripper", "components", "steps", "samples_per_component", "evaluations",
            "init_evaluations", "seconds", "eval_samples", "seed", "stopped"]
@@ -52,12 +53,10 @@ def parser():
     ap.add_argument("--out", default="results/hierarchy")
     ap.add_argument("--quick", action="store_true", help="CI-sized study (K = 4, 25 steps, 400 samples)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--components", "-K", type=int)
-    ap.add_argument("--steps", type=int)
-    ap.add_argument("--samples", type=int, help="samples per component and step")
+    ap.add_argument("--components", "-K", type=int, help="components (default: the recipe's 8)")
+    ap.add_argument("--steps", type=int, help="steps (default: the recipe's 400)")
+    ap.add_argument("--samples", type=int, help="samples per component and step (default: the recipe's 10)")
     ap.add_argument("--eval-samples", type=int, help="samples of q for the table (default 10 000; quick 400)")
-    ap.add_argument("--lr", type=float, help="Adam step size of the means and Cholesky factors (default 0.005: "
-                    "the fit's default 0.05 overshoots the narrow 34-D target)")
     ap.add_argument("--verbose", action="store_true", help="also the fit loop's progress lines")
     return ap
 
@@ -76,7 +75,7 @@ def problems():
                                   gripper_expert=Gaussian(HIERARCHY_GRIPPER, std=float(ug.wide.std)))
     pw = Problem("hierarchy-abandoned", pa.robot, Target(pa.robot, terms, name="hierarchy-abandoned"), pa.lower,
                  pa.upper, checks, "hierarchy with the gripper expert replaced by the Uni-Gauss wide part",
-                 dict(pa.info))
+                 dict(pa.info), recipe=pa.recipe)
     return pa, pb, pw, float(ug.weight)
 
 
@@ -120,41 +119,31 @@ def figure(path, runs, n_draw):
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser().parse_args(argv)
-    from pinvi.distributions import GaussianMixture
-    from pinvi.inference.seeding import seed_mixture
+    from pinvi import solve
 
     cfg = C.settings(args, QUICK, FULL)
-    K = cfg["components"]
     out = C.out_dir(args.out)
     total = C.Timer()
     pa, pb, pw, pi = problems()
-
-    t = C.Timer()
-    qa, ev_a = seed_mixture(pa, K, "gaussian", seed=args.seed)
-    sec_a = t()
-    t = C.Timer()
-    qw, ev_w = seed_mixture(pw, K, "gaussian", seed=args.seed)
-    sec_w = t()
-    C.log(f"seeds: {ev_a} evaluations ({sec_a:.1f} s) on (a), {ev_w} ({sec_w:.1f} s) on the abandoned target")
-    ka = K // 2
-    qb = GaussianMixture(np.vstack([qa.means[:ka], qw.means[:K - ka]]),
-                         chol=np.vstack([qa.chol[:ka], qw.chol[:K - ka]]))
+    K = cfg["components"] or pa.recipe.components
+    over = dict(components=K, steps=cfg["steps"], samples=cfg["samples"], seed=args.seed, progress=args.verbose,
+                evaluate=False)
 
     rows, fitted = [], {}
-    for key, title, problem, q, init_ev, init_s in (
-            ("a", "(a) no hierarchy (gripper Gaussian) = gripper fulfilled", pa, qa, ev_a, sec_a),
-            ("b", "(b) hierarchy (gripper Uni-Gauss, π = 0.9)", pb, qb, ev_a + ev_w, sec_a + sec_w),
-            ("w", "gripper abandoned (wide part only)", pw, qw, ev_w, sec_w)):
-        res, secs, evals = C.fit_mixture(problem.target, q, steps=cfg["steps"], samples=cfg["samples"],
-                                         seed=args.seed, init_evaluations=init_ev, init_seconds=init_s, label=key,
-                                         verbose=args.verbose, lr={"means": cfg["lr"], "chol_raw": cfg["lr"]})
+    for key, title, problem in (("a", "(a) no hierarchy (gripper Gaussian) = gripper fulfilled", pa),
+                                ("b", "(b) hierarchy (gripper Uni-Gauss, π = 0.9)", pb),
+                                ("w", "gripper abandoned (wide part only)", pw)):
+        res = solve(problem, **over)
+        q = res.model
         t = C.Timer()
         X, rep, s = summarise(problem, q, cfg["eval_samples"], args.seed + 1)
         C.log(f"[{key}] primary {s['share_primary']:.3f}, all {s['share_all']:.3f}, −ELBO {s['neg_elbo']:.2f} ± "
-              f"{s['neg_elbo_stderr']:.2f}, IS log Z {s['log_z_is']:.2f} (evaluation {t():.1f} s)")
+              f"{s['neg_elbo_stderr']:.2f}, IS log Z {s['log_z_is']:.2f} ({res.seconds:.1f} s fit, evaluation "
+              f"{t():.1f} s)")
         row = {"case": title, **{k: v for k, v in s.items() if k != "gripper_ok"}, "components": K,
-               "steps": res.steps, "samples_per_component": cfg["samples"], "evaluations": evals,
-               "init_evaluations": init_ev, "seconds": secs, "seed": args.seed, "stopped": res.stopped or ""}
+               "steps": res.steps, "samples_per_component": res.settings["recipe"]["samples"],
+               "evaluations": res.evaluations, "init_evaluations": res.start_evaluations, "seconds": res.seconds,
+               "seed": args.seed, "stopped": res.stopped or ""}
         rows.append(row)
         fitted[key] = (title, problem, q, X, s)
         q.save(out / f"model_{key}.npz", metadata={"problem": problem.name, "seed": args.seed})
@@ -190,9 +179,8 @@ def main(argv=None):
              "−ELBO ± standard error from the same samples; log_z_is = log mean exp(log p̃ − log q), ess its "
              "effective sample size; weight_at_gripper: total weight of the components whose mean meets the "
              "gripper check.",
-             f"K = {K} Gaussian, S = {cfg['samples']} per component and step, Adam step size {cfg['lr']} (means, "
-             "Cholesky factors); evaluations include the seeding "
-             "(for (b): both seed sets).",
+             f"K = {K} Gaussian, the hierarchy recipe ({pa.recipe.summary()}; steps, S as in the table); "
+             "evaluations include the seeding (for (b): both seed sets).",
              f"Command: {C.command_line('hierarchy.py', argv)}; total {total():.1f} s."]
     ms_md = ("## Model selection (one fit per combination of fulfilled / abandoned gripper)\n\n"
              + C.markdown_table(ms_rows, MS_COLUMNS) + "\n\n"

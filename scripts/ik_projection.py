@@ -63,18 +63,12 @@ def quantile_row(label, err, radius):
 
 def run_fit(problem, cfg, args, label):
     from pinvi.evaluation import metrics
-    from pinvi.inference.starts import initial_mixture
 
-    t = C.Timer()
-    q, init_evals = initial_mixture(problem, cfg["components"], args.family, seed=args.seed, method="em",
-                                    n_points=cfg["n_points"])
-    init_seconds = t()
     G, _ = metrics.grid_points(problem.lower, problem.upper, cfg["grid"])
     grid_lp = problem.target.log_prob(G)                 # p̃ on the grid, once (not counted as fit evaluations)
-    g0 = metrics.grid_metrics(grid_lp, q.log_prob(G))
-    res, secs, evals = C.fit_mixture(problem.target, q, steps=cfg["steps"], samples=cfg["samples"],
-                                     seed=args.seed, init_evaluations=init_evals, init_seconds=init_seconds,
-                                     label=label, verbose=args.verbose)
+    res = C.fit(problem, label=label, verbose=args.verbose, components=cfg["components"], family=args.family,
+                steps=cfg["steps"], samples=cfg["samples"], start="em", n_points=cfg["n_points"], seed=args.seed)
+    q, secs, evals, init_evals = res.model, res.seconds, res.evaluations, res.start_evaluations
     X, rep = C.sample_report(problem, q, cfg["eval_samples"], args.seed + 1)
     ok = np.logical_and.reduce(list(rep["per"].values()))
     g = metrics.grid_metrics(grid_lp, q.log_prob(G))
@@ -82,7 +76,7 @@ def run_fit(problem, cfg, args, label):
            "steps": res.steps, "samples_per_component": cfg["samples"], "evaluations": evals,
            "init_evaluations": init_evals, "seconds": secs, "neg_elbo": rep["neg_elbo"],
            "neg_elbo_stderr": rep["neg_elbo_stderr"], "success_rate": float(np.mean(ok)), "bc": g["bc"],
-           "ovl": g["ovl"], "init_bc": g0["bc"], "init_ovl": g0["ovl"], "grid": f"{cfg['grid']}x{cfg['grid']}", "stopped": res.stopped or ""}
+           "ovl": g["ovl"], "grid": f"{cfg['grid']}x{cfg['grid']}", "stopped": res.stopped or ""}
     C.log(f"[{label}] −ELBO {rep['neg_elbo']:.3f} ± {rep['neg_elbo_stderr']:.3f}, success {row['success_rate']:.3f}, "
           f"BC {g['bc']:.3f}, OVL {g['ovl']:.3f}")
     return q, X, row
@@ -141,16 +135,16 @@ def main(argv=None):
     cols = ["points"] + [f"q{p}" for p in QUANTILES] + ["mean", "within_success_radius", "n", "components",
                                                        "family", "seed"]
     fcols = ["problem", "family", "components", "seed", "steps", "samples_per_component", "evaluations",
-             "init_evaluations", "seconds", "neg_elbo", "neg_elbo_stderr", "success_rate", "bc", "ovl", "init_bc", "init_ovl", "grid",
+             "init_evaluations", "seconds", "neg_elbo", "neg_elbo_stderr", "success_rate", "bc", "ovl", "grid",
              "stopped"]
     C.write_csv(out / "fits.csv", [fit_ik, fit_line], fcols)
     notes = [f"|e_y − 1.2| in metres for {rows[0]['n']} samples of each q (seed {args.seed + 1}); "
              f"within_success_radius: share ≤ 2.58 · 0.01 = {r_ik:.4f} m (the ik_projection success radius).",
              "P₂: two damped Gauss–Newton steps on e_y (λ = 1e-3), problem.info['projection'].",
              "line2d's own q (σ = 0.05, no projection) is shown for scale.",
-             "Fits: BC / OVL against the fit's own p̃ on the grid of cell midpoints of [−π, π]²; init_bc / init_ovl: "
-             "the same for the EM initial mixture (the reverse-KL fit trades coverage for −ELBO on ik_projection, "
-             "whose p̃ is broken by thin regions where P₂ fails).",
+             "Fits: `pinvi.solve` (EM start, plain Adam; the settings in the table); BC / OVL against the fit's own p̃ "
+             "on the grid of cell midpoints of [−π, π]² (the reverse-KL fit trades coverage for −ELBO on "
+             "ik_projection, whose p̃ is broken by thin regions where P₂ fails).",
              f"Command: {C.command_line('ik_projection.py', argv)}; total {total():.1f} s."]
     extra = "## Fits\n\n" + C.markdown_table([fit_ik, fit_line], fcols)
     C.write_table(out, "table", rows, cols, "ik_projection (fig:ik_001): |e_y − 1.2| quantiles for samples of q",

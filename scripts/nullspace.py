@@ -9,8 +9,8 @@ Cases (bimanual5, left arm = primary):
   gradient filtered through the null space of the left arm's chart Jacobian (priority=True);
   primary-only: conflicting targets with the left-arm expert alone (arms="left").
 Every fit follows the target's own gradient (filtered in (c)); −ELBO is reported with the unfiltered log p̃
-(target.log_prob). Initialisation: K means at Sobol points of [−π, π]⁵ climbed by Adam on the same
-(filtered) gradient, isotropic covariances (`pinvi.inference.starts.initial_mixture`, box + climb; counted).
+(target.log_prob). Fits: `pinvi.solve` with the bimanual5 recipe (K means at Sobol points of [−π, π]⁵ climbed by
+Adam on the same (filtered) gradient, isotropic covariances, counted; plain Adam steps).
 
 Table (table.csv / table.md): each arm's median task error ‖hand − target‖ over samples of q, success
 rates, −ELBO ± standard error, evaluations, seconds. The requirement checked: (c)'s primary (left) error
@@ -34,8 +34,8 @@ CASES = {                                  # name -> (title, make_problem option
                                                                                   priority=True)),
     "primary": ("primary only (left arm alone)", dict(targets="conflicting", arms="left")),
 }
-FULL = dict(components=10, steps=1500, samples=100, climb=100, scale=0.05, eval_samples=10000)
-QUICK = dict(components=6, steps=300, samples=40, climb=60, scale=0.05, eval_samples=4000)
+FULL = dict(components=None, steps=None, samples=None, eval_samples=10000)
+QUICK = dict(components=6, steps=300, samples=40, eval_samples=4000)
 COLUMNS = ["case", "targets", "priority", "arms", "left_error_median", "right_error_median", "left_success",
            "right_success", "success_rate", "neg_elbo", "neg_elbo_stderr", "components", "steps",
            "samples_per_component", "evaluations", "init_evaluations", "seconds", "seed", "stopped"]
@@ -63,17 +63,13 @@ def hand_errors(problem, X):
 
 
 def run_case(key, cfg, args):
-    from pinvi.inference.starts import initial_mixture
     from pinvi.problems import make_problem
 
     title, options = CASES[key]
     problem = make_problem("bimanual5", **options)
-    t = C.Timer()
-    q, init_evals = initial_mixture(problem, cfg["components"], "gaussian", seed=args.seed, scale=cfg["scale"],
-                                    climb_steps=cfg["climb"])
-    res, secs, evals = C.fit_mixture(problem.target, q, steps=cfg["steps"], samples=cfg["samples"],
-                                     seed=args.seed, init_evaluations=init_evals, init_seconds=t(), label=key,
-                                     verbose=args.verbose)
+    res = C.fit(problem, label=key, verbose=args.verbose, components=cfg["components"], steps=cfg["steps"],
+                samples=cfg["samples"], seed=args.seed)
+    q, secs, evals, init_evals = res.model, res.seconds, res.evaluations, res.start_evaluations
     X, rep = C.sample_report(problem, q, cfg["eval_samples"], args.seed + 1)
     el, er = hand_errors(problem, X)
     per = rep["per"]
@@ -86,7 +82,8 @@ def run_case(key, cfg, args):
            "right_error_median": float(np.median(er)), "left_success": float(np.mean(el <= rl)),
            "right_success": float(np.mean(er <= rr)), "success_rate": float(np.mean(ok)),
            "neg_elbo": rep["neg_elbo"], "neg_elbo_stderr": rep["neg_elbo_stderr"],
-           "components": cfg["components"], "steps": res.steps, "samples_per_component": cfg["samples"],
+           "components": res.model.n_components, "steps": res.steps,
+           "samples_per_component": res.settings["recipe"]["samples"],
            "evaluations": evals, "init_evaluations": init_evals, "seconds": secs, "seed": args.seed,
            "stopped": res.stopped or ""}
     C.log(f"[{key}] left error {row['left_error_median']:.4f}, right error {row['right_error_median']:.4f}, "

@@ -6,8 +6,8 @@
 
 Two Gaussian mixtures: one fitted to panda7 + the obstacle expert log Φ((d_min(x) − 0.02)/0.01)
 (make_problem("obstacles"); d_min from coal on panda_collision.urdf's capsules), one to panda7 alone
-(make_problem("obstacles", obstacle=False)). Initialisation: `pinvi.inference.seeding.seed_mixture` (projected Sobol
-starts, Laplace covariances; counted).
+(make_problem("obstacles", obstacle=False)). Fits: `pinvi.solve` with the obstacles recipe (projected Sobol starts,
+Laplace covariances, counted; plain Adam).
 
 Collision-free rate: an independent check, not the fitted expert: a fresh Pinocchio GeometryModel from the
 *meshes* of panda.urdf (coal BVH triangle meshes, not convex hulls or capsules) plus the sphere, every link
@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-FULL = dict(components=20, steps=1000, samples=30, eval_samples=10000, n_draw=25)
+FULL = dict(components=None, steps=None, samples=None, eval_samples=10000, n_draw=25)
 QUICK = dict(components=6, steps=120, samples=20, eval_samples=2000, n_draw=12)
 COLUMNS = ["case", "collision_free_mesh", "success_rate", "success_panda7", "gripper", "obstacle_expert_ok",
            "check_agreement", "mesh_distance_median", "neg_elbo", "neg_elbo_stderr", "components", "steps",
@@ -81,12 +81,9 @@ class MeshCheck:
 
 
 def run(key, title, problem, p_obs, checker, cfg, args):
-    from pinvi.inference.seeding import seed_mixture
-
-    t = C.Timer()
-    q, init_ev = seed_mixture(problem, cfg["components"], "gaussian", seed=args.seed)
-    res, secs, evals = C.fit_mixture(problem.target, q, steps=cfg["steps"], samples=cfg["samples"], seed=args.seed,
-                                     init_evaluations=init_ev, init_seconds=t(), label=key, verbose=args.verbose)
+    res = C.fit(problem, label=key, verbose=args.verbose, components=cfg["components"], steps=cfg["steps"],
+                samples=cfg["samples"], seed=args.seed)
+    q, secs, evals, init_ev = res.model, res.seconds, res.evaluations, res.start_evaluations
     t = C.Timer()
     X, rep = C.sample_report(problem, q, cfg["eval_samples"], args.seed + 1)
     _, per = C.evaluate_samples(p_obs, X)                  # the obstacles problem's checks, for both fits
@@ -99,8 +96,8 @@ def run(key, title, problem, p_obs, checker, cfg, args):
            "obstacle_expert_ok": float(np.mean(capsule_free)),
            "check_agreement": float(np.mean(capsule_free == ~hit)),
            "mesh_distance_median": float(np.median(dist)), "neg_elbo": rep["neg_elbo"],
-           "neg_elbo_stderr": rep["neg_elbo_stderr"], "components": cfg["components"], "steps": res.steps,
-           "samples_per_component": cfg["samples"], "evaluations": evals, "init_evaluations": init_ev,
+           "neg_elbo_stderr": rep["neg_elbo_stderr"], "components": res.model.n_components, "steps": res.steps,
+           "samples_per_component": res.settings["recipe"]["samples"], "evaluations": evals, "init_evaluations": init_ev,
            "seconds": secs, "eval_samples": cfg["eval_samples"], "seed": args.seed, "stopped": res.stopped or ""}
     C.log(f"[{key}] collision-free (meshes) {row['collision_free_mesh']:.3f}, success {row['success_rate']:.3f}, "
           f"panda7 success {row['success_panda7']:.3f}, −ELBO {rep['neg_elbo']:.3f} (evaluation {t():.1f} s)")

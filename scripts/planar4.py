@@ -1,25 +1,18 @@
-"""planar4 (benchmarks.md): a Gaussian mixture by natural-gradient VI within 1 M target evaluations.
+"""planar4 (benchmarks.md): the planar4 recipe within 1 M target evaluations, over seeds.
 
     python scripts/planar4.py                       # full study: seeds 0-4, 1 M evaluations each
-    python scripts/planar4.py --quick               # CI: one seed, 300 k evaluations, ~10 s
+    python scripts/planar4.py --quick               # CI: one seed, 300 k evaluations, K = 64, ~10 s
     python scripts/planar4.py --seeds 3 --out DIR   # one seed
 
-Strategy (pinvi.inference.strategies), every target evaluation counted (the target's own counter is checked):
-1. N0 = 1024 quasi-random starts from the prior N(0, diag(1, 0.2², …)) (Sobol through the normal
-   quantile), each climbed uphill on log p̃ by Adam, step 0.03 → 3e-4 over 150 steps (155 k evaluations);
-2. the K = 256 best climbed points become the means of K Gaussians with covariance (1e-3)² I, equal
-   weights; every single-linkage cluster (distance 0.8) of the climbed points within 12 nats of the best
-   keeps at least 4 of them (so the rare (−7, 0) modes are not lost);
-3. natural-gradient VI (iBLR with Stein Hessians from the target's gradients, mirror-descent weights,
-   4 samples per component on average, half of them allocated by weight, step 0.15 → 0.01 by a cosine)
-   until the budget is spent; every component is split in two along its widest direction after 30 % and
-   60 % of the budget (256 → 512 → 1024 components).
-The final −ELBO (pinvi.evaluation.metrics.neg_elbo, fresh samples) is evaluated after the budget and its
-evaluations are reported separately; so are the modes and masses per goal (pinvi.evaluation.metrics.planar4_modes
-with the end effector e(x) = Σ_i (cos, sin)(θ1 + … + θi)).
+Each seed: `pinvi.solve(make_problem("planar4"), seed=s)` — the problem's recipe (`pinvi.problems.benchmarks.
+planar4_recipe`): 1024 climbed quasi-random starts of the prior, the 256 best with a quota per cluster,
+natural-gradient (iBLR) steps with Stein Hessians, mirror-descent weights, splits at 30 % and 60 % of the budget
+(256 → 1024 components); every target evaluation counted (the target's own counter is checked). The options
+below override single settings of the recipe (a study of its sensitivity). The final −ELBO (fresh samples) is
+evaluated after the budget and its evaluations are reported separately; so are the modes and masses per goal.
 
 Record (seed 0 unless noted, −ELBO from fresh samples after 1 M evaluations): Adam on the
-reparameterised gradient (pinvi.inference.objectives) with scale-free Cholesky steps and whitened mean steps, K = 128,
+reparameterised gradient with scale-free Cholesky steps and whitened mean steps, K = 128,
 climbed starts: 16.3 (15.3 with S = 8; 16.6 annealed from T = 10; 18.4 without the score term); iBLR
 without splits: K = 128 12.17, K = 256 12.03 (seeds 0-2: 12.03-12.04), K = 384 / 512: 12.02-12.07;
 + splits 256 → 1024: 11.73. No gain: temperature annealing (T0 = 10: 12.03), antithetic samples (12.05),
@@ -36,36 +29,27 @@ import csv
 import json
 import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from pinvi.evaluation.metrics import neg_elbo, planar4_modes
-from pinvi.distributions import GaussianMixture
+from pinvi import solve
+from pinvi.inference.objectives import neg_elbo
+from pinvi.evaluation.metrics import planar4_modes
 from pinvi.problems import make_problem
-from pinvi.inference.strategies import climb, cluster_labels, fit_ngvi, normal_starts, select_starts
+from pinvi.problems.benchmarks import end_effector
 
 GOAL_NAMES = ["(7, 0)", "(-7, 0)", "(0, 7)", "(0, -7)"]
-PRIOR_STD = np.r_[1.0, 0.2 * np.ones(9)]          # benchmarks.md: N(0, diag(1.0², 0.2², …, 0.2²))
 TARGET, STRETCH = 12.3, 11.9
 REFERENCES = {"gmmvi 1.1 (this machine)": [(0.90e6, 12.47), (2.66e6, 12.23)],
               "VIPS (5 seeds)": [(4.9e6, 11.87), (12.3e6, 12.12)]}      # final values range over 5 seeds
 
-FULL = dict(seeds=[0, 1, 2, 3, 4], budget=1_000_000, components=256, samples=4.0, starts=1024,
-            climb_steps=150, s0=1e-3, beta=0.15, beta_final=0.01, beta_schedule="cosine",
-            beta_weights=0.1, allocation=0.5, split_at=[0.3, 0.6], split_offset=0.6, good_within=12.0, cluster_distance=0.8,
-            per_cluster=4, final_samples=20000)
-QUICK = dict(seeds=[0], budget=300_000, components=64, samples=4.0, starts=512, climb_steps=100,
-             s0=1e-3, beta=0.15, beta_final=0.01, beta_schedule="cosine", beta_weights=0.1,
-             allocation=0.5, split_at=[0.3, 0.6], split_offset=0.6, good_within=12.0, cluster_distance=0.8,
-             per_cluster=4, final_samples=10000)
-
-
-def end_effector(X):
-    """e(x) = Σ_i (cos, sin)(θ1 + … + θi) for links of length 1: (N, 2)."""
-    c = np.cumsum(np.asarray(X, dtype=float), axis=1)
-    return np.stack([np.cos(c).sum(1), np.sin(c).sum(1)], axis=1)
+FULL = dict(seeds=[0, 1, 2, 3, 4], final_samples=20000)
+QUICK = dict(seeds=[0], budget=300_000, components=64, starts=512, climb_steps=100, final_samples=10000)
+# command-line option -> recipe setting it overrides
+OVERRIDES = {"budget": "budget", "components": "components", "samples": "samples", "starts": "starts",
+             "climb_steps": "climb_steps", "beta": "beta", "beta_weights": "beta_weights", "allocation": "allocation",
+             "split_at": "splits", "split_offset": "split_offset", "per_cluster": "per_cluster", "s0": "s0"}
 
 
 def log(msg):
@@ -76,36 +60,15 @@ def run_seed(seed, cfg, out):
     """One complete run; returns the row of figures and the history."""
     problem = make_problem("planar4")
     target = problem.target
-    target.temperature = 1.0
-    t0 = time.perf_counter()
     ev0 = target.evaluations
-
-    # 1. starts and climbs
-    X0 = normal_starts(cfg["starts"], PRIOR_STD, seed=seed)
-    cl = climb(target, X0, cfg["climb_steps"])
-    log(f"seed {seed}: climbed {cfg['starts']} starts ({cl.evaluations} evaluations), "
-        f"{np.sum(cl.log_p > -7)} with log p > -7")
-
-    # 2. initial mixture
-    K = cfg["components"]
-    good = cl.log_p >= np.max(cl.log_p) - cfg["good_within"]
-    groups = cluster_labels(cl.X, cfg["cluster_distance"], mask=good)
-    idx = select_starts(cl.X, cl.log_p, K, groups=groups, min_per_group=cfg["per_cluster"])
-    log(f"seed {seed}: {groups.max() + 1} clusters of climbed points within {cfg['good_within']} nats of the best")
-    D = problem.dim
-    q = GaussianMixture(cl.X[idx], chol=np.broadcast_to(cfg["s0"] * np.eye(D), (K, D, D)).copy())
-
-    # 3. natural-gradient VI on the rest of the budget
-    res = fit_ngvi(target, q, budget=cfg["budget"] - cl.evaluations, samples=cfg["samples"],
-                   allocation=cfg["allocation"], beta=cfg["beta"], beta_final=cfg["beta_final"],
-                   beta_schedule=cfg["beta_schedule"], beta_weights=cfg["beta_weights"],
-                   split_at=cfg["split_at"], split_offset=cfg["split_offset"], seed=seed)
-    q = res.mixture
-    seconds = time.perf_counter() - t0
+    overrides = {OVERRIDES[k]: v for k, v in cfg.items() if k in OVERRIDES and v is not None}
+    if "splits" in overrides:
+        overrides["splits"] = tuple(overrides["splits"])
+    res = solve(problem, seed=seed, progress=cfg.get("verbose", False), evaluate=False, **overrides)
+    q = res.model
     evaluations = target.evaluations - ev0
-    if evaluations != cl.evaluations + res.evaluations:
-        raise RuntimeError(f"evaluation count mismatch: target counted {evaluations}, strategy "
-                           f"{cl.evaluations} + {res.evaluations}")
+    if evaluations != res.evaluations:
+        raise RuntimeError(f"evaluation count mismatch: target counted {evaluations}, the solver {res.evaluations}")
     if res.stopped:
         log(f"seed {seed}: {res.stopped}")
 
@@ -116,27 +79,20 @@ def run_seed(seed, cfg, out):
     modes = planar4_modes(q.means, q.weights, end_effector, target)
     row = {
         "seed": seed, "neg_elbo": ne.value, "stderr": ne.stderr, "entropy": ne.entropy,
-        "evaluations": int(evaluations), "climb_evaluations": int(cl.evaluations),
-        "fit_evaluations": int(res.evaluations), "final_evaluations": int(final_evaluations),
-        "seconds": seconds, "steps": res.steps, "components": q.n_components,
+        "evaluations": int(res.evaluations), "climb_evaluations": int(res.start_evaluations),
+        "fit_evaluations": int(res.evaluations - res.start_evaluations), "final_evaluations": int(final_evaluations),
+        "seconds": res.seconds, "steps": res.steps, "components": q.n_components,
         "modes_total": int(modes["total"]),
         **{f"modes {g}": int(c) for g, c in zip(GOAL_NAMES, modes["counts"])},
         **{f"mass {g}": float(m) for g, m in zip(GOAL_NAMES, modes["masses"])},
         **{f"mass_found {g}": float(m) for g, m in zip(GOAL_NAMES, modes["masses_found"])},
         "stopped": res.stopped or "",
     }
-    log(f"seed {seed}: -ELBO {ne.value:.3f} ± {ne.stderr:.3f}  evaluations {evaluations}  "
-        f"modes {modes['counts'].tolist()}  masses {np.round(modes['masses'], 3).tolist()}  {seconds:.1f} s")
+    log(f"seed {seed}: -ELBO {ne.value:.3f} ± {ne.stderr:.3f}  evaluations {res.evaluations}  "
+        f"modes {modes['counts'].tolist()}  masses {np.round(modes['masses'], 3).tolist()}  {res.seconds:.1f} s")
     q.save(out / f"model_seed{seed}.npz", metadata={"problem": "planar4", "seed": int(seed)})
-    hist = dict(res.history)
-    hist["evaluations"] = [e + cl.evaluations for e in hist["evaluations"]]
-    keys = list(hist)
-    with open(out / f"history_seed{seed}.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(keys)
-        for vals in zip(*(hist[k] for k in keys)):
-            w.writerow([f"{v:.8g}" for v in vals])
-    return row, hist
+    res.save_history(out / f"history_seed{seed}.csv")
+    return row, res.history, res.settings["recipe"]
 
 
 def smooth(y, n=25):
@@ -167,7 +123,8 @@ def figure(rows, hists, path, cfg):
     ax.axhline(STRETCH, color="k", lw=0.7, ls=":", label=f"stretch {STRETCH}")
     ax.set_xscale("log")
     ax.set_ylim(11.5, 16.0)
-    ax.set_xlim(cfg["budget"] * 0.15, 1.5e7 if cfg["budget"] >= 5e5 else cfg["budget"] * 1.5)
+    budget = max(r["evaluations"] for r in rows)
+    ax.set_xlim(budget * 0.15, 1.5e7 if budget >= 5e5 else budget * 1.5)
     ax.set_xlabel("target evaluations (climbs included)")
     ax.set_ylabel("−ELBO")
     ax.set_title("planar4: natural-gradient mixture VI (dots: final, ≥ 10 000 fresh samples)", fontsize=9)
@@ -177,11 +134,11 @@ def figure(rows, hists, path, cfg):
     plt.close(fig)
 
 
-def summary(rows, cfg, path, command):
+def summary(rows, cfg, recipe, path, command):
     v = np.array([r["neg_elbo"] for r in rows])
-    lines = ["# planar4 — natural-gradient mixture VI", "",
+    lines = ["# planar4 — the planar4 recipe (natural-gradient mixture VI)", "",
              f"Command: `{command}`", "",
-             "Settings: " + ", ".join(f"{k} = {cfg[k]}" for k in cfg if k != "seeds"), "",
+             "Recipe as run: " + ", ".join(f"{k} = {v}" for k, v in recipe.items() if v not in (None, [], {})), "",
              "| seed | −ELBO | ± stderr | evaluations | modes (7,0) (−7,0) (0,7) (0,−7) | masses | s |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -192,7 +149,7 @@ def summary(rows, cfg, path, command):
     lines += ["", f"Mean −ELBO over {len(rows)} seed(s): {v.mean():.3f} (min {v.min():.3f}, max {v.max():.3f}); "
               f"−ELBO ≤ {TARGET} (target, within 1 M evaluations) by {np.sum(v <= TARGET)}/{len(rows)} seeds, "
               f"≤ {STRETCH} (stretch) by {np.sum(v <= STRETCH)}/{len(rows)}, with at most "
-              f"{max(r['evaluations'] for r in rows)} evaluations (budget {cfg['budget']}).",
+              f"{max(r['evaluations'] for r in rows)} evaluations (budget {recipe['evaluations']}).",
               "", "Evaluations include the climbs; the final estimate's own evaluations "
               f"({rows[0]['final_evaluations']} per seed) are not included.",
               "References: gmmvi 1.1 on this machine 12.47 after 0.90 M, 12.23 after 2.66 M; "
@@ -212,8 +169,6 @@ def main(argv=None):
     ap.add_argument("--starts", type=int, help="climb starts")
     ap.add_argument("--climb-steps", type=int)
     ap.add_argument("--beta", type=float)
-    ap.add_argument("--beta-final", type=float)
-    ap.add_argument("--beta-schedule", choices=["constant", "geometric", "cosine", "linear"])
     ap.add_argument("--beta-weights", type=float)
     ap.add_argument("--allocation", type=float)
     ap.add_argument("--split-at", type=float, nargs="*", help="budget fractions at which to split all components")
@@ -221,11 +176,12 @@ def main(argv=None):
     ap.add_argument("--per-cluster", type=int, help="components kept per cluster of climbed points")
     ap.add_argument("--s0", type=float, help="initial component standard deviation")
     ap.add_argument("--final-samples", type=int, help="fresh samples of the final −ELBO (≥ 10 000)")
+    ap.add_argument("--verbose", action="store_true", help="the solver's progress lines")
     args = ap.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
-    for k in list(cfg):
+    for k in list(OVERRIDES) + ["seeds", "final_samples", "verbose"]:
         v = getattr(args, k, None)
-        if v is not None:
+        if v is not None and v is not False:
             cfg[k] = v
     if cfg["final_samples"] < 10000:
         ap.error("--final-samples must be at least 10 000 (benchmarks.md)")
@@ -234,7 +190,7 @@ def main(argv=None):
     command = " ".join(["python scripts/planar4.py"] + list(sys.argv[1:] if argv is None else argv))
     rows, hists = [], []
     for seed in cfg["seeds"]:
-        row, hist = run_seed(seed, cfg, out)
+        row, hist, recipe = run_seed(seed, cfg, out)
         rows.append(row)
         hists.append(hist)
     keys = list(rows[0])
@@ -242,8 +198,9 @@ def main(argv=None):
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
-    (out / "results.json").write_text(json.dumps({"config": cfg, "command": command, "seeds": rows}, indent=2))
-    summary(rows, cfg, out / "summary.md", command)
+    (out / "results.json").write_text(json.dumps({"config": cfg, "recipe": recipe, "command": command, "seeds": rows},
+                                                 indent=2))
+    summary(rows, cfg, recipe, out / "summary.md", command)
     figure(rows, hists, out / "planar4.png", cfg)
     log(f"wrote {out}/results.csv, results.json, summary.md, planar4.png")
     return rows

@@ -5,11 +5,11 @@
     python scripts/table1.py --quick --out tmp     # a CI-sized subset (K = 1, 5; one seed; few steps)
     python scripts/table1.py --components 20 --families banana --seeds 0 1 --steps 2000
 
-Each fit: make_problem("line2d"), an initial mixture (`pinvi.inference.starts.initial_mixture`, by default
-`method="em"`: EM on p̃ at 2¹⁶ Sobol points of the box, whose evaluations are counted), `pinvi.inference.loop.fit`,
-then the metrics of /work/shared/benchmarks.md (line2d): BC, OVL, D½ = −2 log BC and the paper-style
-2(1 − BC) on the 512 × 512 grid of cell midpoints of [−π, π]², and the −ELBO with its standard error from
-10 000 fresh samples (`pinvi.evaluation.metrics.neg_elbo`). Seconds are initialisation + fit (not the metrics).
+Each fit: `pinvi.solve(make_problem("line2d"), components=K, family=f, seed=s)` — the problem's recipe (EM start
+on p̃ at 2¹⁶ Sobol points, whose evaluations are counted; plain Adam, S = 100, 500 steps), `--steps` / `--samples`
+override it — then the metrics of /work/shared/benchmarks.md (line2d): BC, OVL, D½ = −2 log BC and the
+paper-style 2(1 − BC) on the 512 × 512 grid of cell midpoints of [−π, π]², and the −ELBO with its standard error
+from 10 000 fresh samples (`result.metrics`). Seconds are start + fit (not the metrics).
 
 Output folder: fits.csv (one row per fit), table.md (medians over seeds beside the paper's figures),
 figure.png (p̃ with iso-lines and q for banana and Gaussian mixtures at the same K), models/*.npz.
@@ -39,11 +39,10 @@ PAPER = {
     20: {"banana": (0.995, 0.936, 0.009), "gaussian": (0.989, 0.895, 0.022)},
 }
 FAMILIES = ("banana", "gaussian")
-COLUMNS = ("family", "components", "seed", "init", "steps", "samples_per_component", "evaluations",
-           "init_evaluations", "init_seconds", "fit_seconds", "seconds", "bc", "ovl", "d_half", "paper_d",
-           "neg_elbo", "neg_elbo_stderr", "entropy", "init_bc", "init_ovl", "stopped")
+COLUMNS = ("family", "components", "seed", "steps", "samples_per_component", "evaluations", "init_evaluations",
+           "seconds", "bc", "ovl", "d_half", "paper_d", "neg_elbo", "neg_elbo_stderr", "entropy", "stopped")
 
-FULL = dict(seeds=[0, 1, 2, 3, 4], components=[1, 5, 10, 15, 20], steps=500, samples=100)
+FULL = dict(seeds=[0, 1, 2, 3, 4], components=[1, 5, 10, 15, 20], steps=None, samples=None)
 QUICK = dict(seeds=[0], components=[1, 5], steps=150, samples=50)
 
 
@@ -55,12 +54,9 @@ def parser():
     ap.add_argument("--seeds", type=int, nargs="+", help="seeds (default 0 1 2 3 4)")
     ap.add_argument("--components", "-K", type=int, nargs="+", help="K values (default 1 5 10 15 20)")
     ap.add_argument("--families", nargs="+", choices=FAMILIES, default=list(FAMILIES))
-    ap.add_argument("--steps", type=int, help="optimiser steps per fit (default 500; quick 150)")
-    ap.add_argument("--samples", type=int, help="samples per component and step (default 100; quick 50)")
-    ap.add_argument("--init", choices=["em", "box"], default="em",
-                    help="initial mixture: EM on p̃ at Sobol points (default) or Sobol means with scale·I")
-    ap.add_argument("--n-points", type=int, default=2 ** 16, help="Sobol points for --init em (default 2^16)")
-    ap.add_argument("--lr-final", type=float, default=0.1, help="final step-size factor of the cosine decay")
+    ap.add_argument("--steps", type=int, help="optimiser steps per fit (default: the recipe's 500; quick 150)")
+    ap.add_argument("--samples", type=int, help="samples per component and step (default: the recipe's 100; "
+                    "quick 50)")
     ap.add_argument("--figure-components", type=int, nargs="+", default=[5, 20],
                     help="K values shown in the figure (those that were fitted; default 5 20)")
     ap.add_argument("--verbose", action="store_true", help="also the fit loop's own progress lines")
@@ -71,28 +67,19 @@ def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
-def run_one(problem, grid_log_p, grid_X, family, K, seed, args):
-    """One fit and its metrics: (row dict, fitted mixture)."""
-    from pinvi.evaluation import metrics
-    from pinvi.inference.loop import fit
-    from pinvi.inference.starts import initial_mixture
+def run_one(problem, family, K, seed, args):
+    """One fit (the problem's recipe) and its metrics: (row dict, fitted mixture)."""
+    from pinvi import solve
 
-    t0 = time.perf_counter()
-    mixture, init_evals = initial_mixture(problem, K, family, seed=seed, method=args.init, n_points=args.n_points)
-    init_seconds = time.perf_counter() - t0
-    g0 = metrics.grid_metrics(grid_log_p, mixture.log_prob(grid_X))
-    result = fit(problem.target, mixture, steps=args.steps, samples=args.samples, seed=seed,
-                 lr_final=args.lr_final, evaluations_offset=init_evals, progress=args.verbose)
-    seconds = init_seconds + result.seconds
-    g = metrics.grid_metrics(grid_log_p, mixture.log_prob(grid_X))
-    ne = metrics.neg_elbo(mixture, problem.target, n=10000, rng=np.random.default_rng(seed + 1))
-    row = {"family": family, "components": K, "seed": seed, "init": args.init, "steps": result.steps,
-           "samples_per_component": args.samples, "evaluations": result.evaluations,
-           "init_evaluations": init_evals, "init_seconds": init_seconds, "fit_seconds": result.seconds,
-           "seconds": seconds, "bc": g["bc"], "ovl": g["ovl"], "d_half": g["d_half"], "paper_d": g["paper_d"],
-           "neg_elbo": ne.value, "neg_elbo_stderr": ne.stderr, "entropy": ne.entropy,
-           "init_bc": g0["bc"], "init_ovl": g0["ovl"], "stopped": result.stopped or ""}
-    return row, mixture
+    r = solve(problem, components=K, family=family, seed=seed, steps=args.steps, samples=args.samples,
+              progress=args.verbose)
+    m = r.metrics
+    row = {"family": family, "components": K, "seed": seed, "steps": r.steps,
+           "samples_per_component": r.settings["recipe"]["samples"], "evaluations": r.evaluations,
+           "init_evaluations": r.start_evaluations, "seconds": r.seconds, "bc": m["bc"], "ovl": m["ovl"],
+           "d_half": m["d_half"], "paper_d": m["paper_d"], "neg_elbo": m["neg_elbo"],
+           "neg_elbo_stderr": m["neg_elbo_stderr"], "entropy": m["entropy"], "stopped": r.stopped or ""}
+    return row, r.model
 
 
 def summarise(rows):
@@ -126,8 +113,9 @@ def markdown(rows, args, command):
         "",
         f"Command: `{command}`",
         "",
-        f"Seeds {', '.join(map(str, seeds))}; init `{args.init}`, {args.steps} steps, {args.samples} samples per "
-        f"component and step, lr_final {args.lr_final}. Metrics on the 512 × 512 grid of cell midpoints of "
+        f"Seeds {', '.join(map(str, seeds))}; the line2d recipe (`pinvi.solve`: EM start, plain Adam), "
+        f"{rows[0]['steps']} steps, {rows[0]['samples_per_component']} samples per component and step. Metrics on "
+        "the 512 × 512 grid of cell midpoints of "
         "[−π, π]² (benchmarks.md). D = 2(1 − BC) as the paper's column; D½ = −2 log BC is also given. "
         "A cell beats the paper when its median BC and median OVL are both higher.",
         "",
@@ -195,23 +183,20 @@ def main(argv=None):
     args.components = args.components if args.components is not None else base["components"]
     args.steps = args.steps if args.steps is not None else base["steps"]
     args.samples = args.samples if args.samples is not None else base["samples"]
-    if any(K < 1 for K in args.components) or args.steps < 0 or args.samples < 1:
-        log("table1: error: components and samples must be >= 1, steps >= 0")
+    if any(K < 1 for K in args.components) or (args.steps or 1) < 1 or (args.samples or 1) < 1:
+        log("table1: error: components, steps and samples must be >= 1")
         return 2
-    from pinvi.evaluation import metrics
     from pinvi.problems import make_problem
 
     out = Path(args.out)
     (out / "models").mkdir(parents=True, exist_ok=True)
     command = " ".join(["python scripts/table1.py"] + list(sys.argv[1:] if argv is None else argv))
     problem = make_problem("line2d")
-    grid_X, _ = metrics.grid_points(problem.lower, problem.upper, 512)
-    grid_log_p = problem.target.log_prob(grid_X)
     rows, models = [], {}
     n_fits = len(args.families) * len(args.components) * len(args.seeds)
     t_all = time.perf_counter()
     log(f"table1: {n_fits} fits (families {args.families}, K {args.components}, seeds {args.seeds}), "
-        f"init {args.init}, {args.steps} steps, S = {args.samples} -> {out}")
+        f"recipe {problem.recipe.summary()} (steps {args.steps or 'recipe'}, S {args.samples or 'recipe'}) -> {out}")
     i = 0
     csv_path = out / "fits.csv"
     with open(csv_path, "w", newline="") as fh:
@@ -221,7 +206,7 @@ def main(argv=None):
             for family in args.families:
                 for seed in args.seeds:
                     i += 1
-                    row, q = run_one(problem, grid_log_p, grid_X, family, K, seed, args)
+                    row, q = run_one(problem, family, K, seed, args)
                     rows.append(row)
                     writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
                     fh.flush()

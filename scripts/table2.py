@@ -6,10 +6,10 @@ evaluated by defensive importance sampling over the joint box (benchmarks.md, pa
     python scripts/table2.py --quick --out tmp     # CI size (K = 1, 10; seed 0; short fits; n = 2^14)
     python scripts/table2.py --components 10 --families banana --seeds 0 1 2
 
-Each fit: make_problem("panda7"); `pinvi.inference.seeding.seed_mixture` (2K Sobol starts in the joint box, projected
-onto the gripper target by 20 Levenberg–Marquardt steps, Laplace / Gauss–Newton covariances; its
-evaluations counted); `pinvi.inference.loop.fit` (Adam on the reparameterised −ELBO, default schedule) with steps and
-samples per component depending on K (1: 1000 × 100, 10: 2000 × 50, 100: 1000 × 20). Metrics:
+Each fit: `pinvi.solve(make_problem("panda7"), components=K, family=f, seed=s)` — the panda7 recipe: projected
+seeding (2K Sobol starts in the joint box, 20 Levenberg–Marquardt steps onto the gripper target, Laplace /
+Gauss–Newton covariances; its evaluations counted), plain Adam on the reparameterised −ELBO, steps and samples per
+component tested per K (1: 1000 × 100, 10: 2000 × 50, 100: 1000 × 20). Metrics:
 `pinvi.evaluation.metrics.defensive_is` over the joint box B with n = 2²⁰ points and IS seeds 0–3 (mean ± std over
 the IS seeds): BC, OVL, D½ = −2 log BC and 2(1 − BC) (compared with the paper's D column); −ELBO with
 its standard error from 10 000 fresh samples; success rate; per-joint standard deviation of the successful
@@ -39,14 +39,13 @@ PAPER = {1: {"banana": (0.091, 1.81), "gaussian": (0.085, 1.89)},
          10: {"banana": (0.362, 1.27), "gaussian": (0.225, 1.55)},
          100: {"banana": (0.587, 0.82), "gaussian": (0.505, 0.98)}}
 FAMILIES = ("banana", "gaussian")
-FIT = {1: (1000, 100), 10: (2000, 50), 100: (1000, 20)}          # K -> (steps, samples per component)
-QUICK_FIT = {1: (150, 50), 10: (150, 20), 100: (100, 5)}
+QUICK_FIT = {1: (150, 50), 10: (150, 20), 100: (100, 5)}          # --quick: K -> (steps, samples) for CI
 FULL = dict(seeds=[0, 1, 2], components=[1, 10, 100], is_n=2 ** 20, is_seeds=[0, 1, 2, 3], n_eval=10000)
 QUICK = dict(seeds=[0], components=[1, 10], is_n=2 ** 14, is_seeds=[0, 1], n_eval=2000)
 JOINTS = [f"joint{i}" for i in range(1, 8)]
 COLUMNS = ("family", "components", "seed", "steps", "samples_per_component", "evaluations", "init_evaluations",
            "init_seconds", "fit_seconds", "seconds", "bc", "bc_std", "paper_d", "paper_d_std", "d_half", "ovl",
-           "log_zp", "init_bc", "neg_elbo", "neg_elbo_stderr", "entropy", "success") + \
+           "log_zp", "neg_elbo", "neg_elbo_stderr", "entropy", "success") + \
     tuple(f"spread_{j}" for j in JOINTS) + ("stopped",)
 
 
@@ -91,36 +90,30 @@ class CachedLogTarget:
 
 
 def run_one(problem, log_target, family, K, seed, args):
+    from pinvi import solve
     from pinvi.evaluation import metrics
-    from pinvi.inference.loop import fit
-    from pinvi.inference.seeding import seed_mixture
+    from pinvi.inference.objectives import neg_elbo
 
-    steps, samples = (QUICK_FIT if args.quick else FIT).get(K, (1000, 20))
+    steps, samples = QUICK_FIT.get(K, (100, 5)) if args.quick else (None, None)
     steps = args.steps if args.steps is not None else steps
     samples = args.samples if args.samples is not None else samples
-    t0 = time.perf_counter()
-    q, init_evals = seed_mixture(problem, K, family, seed=seed, iters=20, shrink=1.0, cov_scale=0.25,
-                                 cov_factor=1.0)
-    init_seconds = time.perf_counter() - t0
-    q0 = q.copy()
-    result = fit(problem.target, q, steps=steps, samples=samples, seed=seed, evaluations_offset=init_evals,
-                 progress=args.verbose)
-    seconds = time.perf_counter() - t0
+    result = solve(problem, components=K, family=family, seed=seed, steps=steps, samples=samples,
+                   progress=args.verbose, evaluate=False)
+    q = result.model
     log_target.store = not log_target.cache      # keep the uniform points of the first model's IS runs
     m = metrics.defensive_is_seeds(log_target, q, problem.lower, problem.upper, seeds=args.is_seeds, n=args.is_n,
                                    chunk=16384)
     log_target.store = False
-    init = metrics.defensive_is(log_target, q0, problem.lower, problem.upper, n=min(args.is_n, 2 ** 16),
-                                seed=args.is_seeds[0], chunk=16384)
-    ne = metrics.neg_elbo(q, problem.target, n=args.n_eval, rng=np.random.default_rng(1000 + seed))
+    ne = neg_elbo(q, problem.target, n=args.n_eval, rng=np.random.default_rng(1000 + seed))
     X = q.sample(args.n_eval, rng=np.random.default_rng(2000 + seed))
     ok, _ = problem.success(X)
     sp = metrics.spread(X, ok)["per_coordinate"]
     row = {"family": family, "components": K, "seed": seed, "steps": result.steps,
-           "samples_per_component": samples, "evaluations": result.evaluations, "init_evaluations": init_evals,
-           "init_seconds": init_seconds, "fit_seconds": result.seconds, "seconds": seconds,
+           "samples_per_component": result.settings["recipe"]["samples"], "evaluations": result.evaluations,
+           "init_evaluations": result.start_evaluations, "init_seconds": result.start_seconds,
+           "fit_seconds": result.seconds - result.start_seconds, "seconds": result.seconds,
            "bc": m["bc_mean"], "bc_std": m["bc_std"], "paper_d": m["paper_d_mean"], "paper_d_std": m["paper_d_std"],
-           "d_half": m["d_half_mean"], "ovl": m["ovl_mean"], "log_zp": m["log_zp_mean"], "init_bc": init["bc"],
+           "d_half": m["d_half_mean"], "ovl": m["ovl_mean"], "log_zp": m["log_zp_mean"],
            "neg_elbo": ne.value, "neg_elbo_stderr": ne.stderr, "entropy": ne.entropy, "success": float(ok.mean()),
            "stopped": result.stopped or ""}
     row.update({f"spread_{j}": float(s) for j, s in zip(JOINTS, sp)})

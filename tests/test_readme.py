@@ -1,4 +1,4 @@
-"""The README's Python examples run as written."""
+"""The README's Python examples run as written (in a fresh folder)."""
 
 import re
 from pathlib import Path
@@ -11,11 +11,20 @@ def test_readme_python_examples_run(tmp_path, monkeypatch):
     assert len(blocks) >= 3
     monkeypatch.chdir(tmp_path)
     env = {}
-    for code in blocks:
+    for i, code in enumerate(blocks):
         exec(compile(code, "README.md", "exec"), env)
+        if i == 0:                                      # talos34 at T = 0.3 with its recipe
+            assert env["result"].status == "completed" and env["result"].metrics["success_rate"] > 0.9
+    assert env["q"].dim == 34 and (tmp_path / "talos34.npz").exists()
     assert env["log_p"].shape == (1000,) and env["grad"].shape == (1000, 7)
-    assert env["X"].shape == (1000, 2) and (tmp_path / "line2d.npz").exists()
-    assert env["samples"].shape == (1000, 7) and env["result"].stopped is None
+    assert env["samples"].shape == (1000, 7)
     print("README conditional example: success", env["ok"].mean())
     assert env["ok"].mean() > 0.25                       # the seeded, briefly trained q(x | y) reaches new targets
-    assert set(env["per_expert"]) >= {"gripper", "balance"}
+    assert set(env["per_expert"]) >= {"gripper", "joint_limits"}
+
+
+def test_the_readme_shows_solve_first_and_no_removed_name():
+    text = README.read_text()
+    assert text.index("pinvi.solve(") < text.index("Your own robot")
+    for gone in ("initial_mixture", "fit_ngvi", "refine(", "fit_conditional", "pinvi.mixtures", "pinvi.seeding"):
+        assert gone not in text, gone

@@ -88,11 +88,12 @@ def test_weighted_em_recovers_a_two_component_mixture():
     np.testing.assert_allclose(C[order[1]], 0.25 * np.eye(2), atol=0.05)
 
 
-def test_initial_mixture_em_counts_its_evaluations_and_checks_method():
-    from pinvi.inference.starts import initial_mixture
+def test_the_em_start_counts_its_evaluations_and_unknown_starts_are_refused():
+    from pinvi import solve
+    from pinvi.inference.recipes import EMStart
     from pinvi.problems import make_problem
     p = make_problem("line2d")
-    q, evals = initial_mixture(p, 3, "banana", seed=1, method="em", n_points=2 ** 12)
+    q, evals = EMStart(n_points=2 ** 12).build(p, 3, "banana", seed=1)
     assert evals == 2 ** 12 and q.family == "banana" and q.n_components == 3
-    with pytest.raises(ValueError, match="method"):
-        initial_mixture(p, 3, method="kmeans")
+    with pytest.raises(ValueError, match="unknown start 'kmeans'"):
+        solve(p, start="kmeans")

@@ -83,3 +83,33 @@ def test_bad_transformation_input_is_rejected():
         JointCoordinates(["panda_joint9"]).needs(r)
     with pytest.raises(ValueError, match="at least one"):
         Stack()
+
+
+def test_output_dimensions_are_known_without_a_target_and_the_contracts_are_abstract(talos):
+    import pytest as _pytest
+    from pinvi.experts.base import Expert
+    from pinvi.transformations.base import Transformation
+    from pinvi.transformations.com import CenterOfMass
+    from pinvi.transformations.frames import FramePosition, FrameRotation
+    from pinvi.transformations.joints import JointCoordinates
+    assert JointCoordinates().output_dim(talos) == 28
+    assert FramePosition("left_sole_link").output_dim(talos) == 3
+    assert FrameRotation("left_sole_link").output_dim(talos) == 9
+    assert CenterOfMass(rows=[0, 1]).output_dim(talos) == 2
+    with _pytest.raises(TypeError):
+        Transformation()
+    with _pytest.raises(TypeError):
+        Expert(3)
+    with _pytest.raises(KeyError):
+        FramePosition("no_such_frame").output_dim(talos)
+
+
+def test_joint_coordinates_jacobian_v_is_the_selection_of_the_chart_jacobian(talos):
+    import numpy as np
+    from pinvi.robot.kinematics import Kinematics
+    from pinvi.transformations.joints import JointCoordinates
+    jc = JointCoordinates()
+    X = np.random.default_rng(0).normal(size=(3, 34)) * 0.1
+    kin = Kinematics(talos, X, needs=jc.needs(talos))
+    _, J = jc.evaluate(kin, jacobian=True)
+    np.testing.assert_allclose(kin.tangent.apply(jc.jacobian_v(kin)), J, atol=1e-12)

@@ -12,6 +12,8 @@ Parameters are read as attributes (`expert.mean`, read-only arrays) and changed 
 change nothing on error.
 """
 
+from abc import ABC, abstractmethod
+
 import numpy as np
 
 from pinvi.errors import check_batch, check_finite
@@ -39,8 +41,8 @@ class Param:
         obj.set(**{self.name: value})
 
 
-class Expert:
-    """Base class: parameter storage and validation, batch checks. Subclasses implement
+class Expert(ABC):
+    """The contract of an expert: parameter storage and validation, batch checks here; subclasses implement
     `log_prob`, `log_prob_and_grad` and `param_grad`, and may override `_validate` (one parameter)
     and `_check` (several parameters together)."""
 
@@ -120,17 +122,17 @@ class Expert:
             raise ValueError(f"U has {U.shape[0]} rows but the parameters of {type(self).__name__} are given per sample for N = {self._n}")
         return U
 
-    def log_prob(self, U):
+    def log_prob(self, U) -> np.ndarray:
         """log p(u_n) for each row of U: (N,)."""
         return self.log_prob_and_grad(U)[0]
 
-    def log_prob_and_grad(self, U):
+    @abstractmethod
+    def log_prob_and_grad(self, U) -> tuple:
         """(log p(u_n), d log p / d u_n): ((N,), (N, dim))."""
-        raise NotImplementedError
 
-    def param_grad(self, U):
+    @abstractmethod
+    def param_grad(self, U) -> dict:
         """{name: d log p(u_n) / d θ_n, shape (N, *shape of one sample's θ)} for every parameter."""
-        raise NotImplementedError
 
     def __repr__(self):
         shapes = ", ".join(f"{k}{tuple(a.shape)}" for k, a in self._p.items())

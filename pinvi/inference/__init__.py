@@ -4,6 +4,6 @@
 
 from pinvi.inference.loop import Budget, Result, run
 from pinvi.inference.recipes import Recipe, auto_recipe
-from pinvi.inference.solve import solve
+from pinvi.inference.solver import solve
 
 __all__ = ["Budget", "Result", "run", "Recipe", "auto_recipe", "solve"]

@@ -262,6 +262,7 @@ def run(objective, model, rule, budget, *, hooks=(), decay=0.1, seed=0, progress
                 changed = sum(int(h.before_step(ctx, model, objective, rule) or 0) for h in hooks)
                 info = rule.step(model, objective, ctx)
                 changed += sum(int(h.after_step(ctx, model, objective, rule, info) or 0) for h in hooks)
+                model.factors()                         # the new model must be usable: its factors invertible
             except (NonFiniteError, np.linalg.LinAlgError) as exc:
                 model.replace_params(good)
                 kind = "" if isinstance(exc, NonFiniteError) else "a factor became singular: "

@@ -16,6 +16,7 @@ Starts (`build(problem, K, family, seed) -> (model, evaluations)`):
 Budget: `steps` and/or `evaluations` (target evaluations of the whole fit, the start's included) and
 `seconds`. `sizes` maps a number of components to the settings tested for it (e.g. panda7: K = 1, 10, 100);
 the entry with the largest K not above the requested one applies (the smallest entry below it).
+`temperatures` maps a temperature to the settings tested up to it (e.g. talos34 at T ≤ 0.5: a short budget).
 
 `recipe.override(**settings)` returns a new recipe: recipe fields by name (components, family, steps,
 evaluations, seconds, temperature, decay, weight_freeze, reseed_every, reseed_threshold, splits,
@@ -180,6 +181,7 @@ class SeededStart(Start):
     edge_margin: float = 0.1
     base_box: object = None
     joint_prior_scale: dict = None
+    alternatives: bool = False
     name = "seeded"
 
     def build(self, problem, n_components, family, seed):
@@ -229,14 +231,15 @@ class ConditionalBoxStart(Start):
 
 @dataclass
 class GivenStart(Start):
-    """A model of your own (copied; its K and family are the fit's)."""
+    """A model of your own (copied; its K and family are the fit's), and the target evaluations it cost."""
     model: object = None
+    evaluations: int = 0
     name = "given"
 
     def build(self, problem, n_components, family, seed):
         if self.model is None:
             raise ValueError("GivenStart needs a model")
-        return self.model.copy(), 0
+        return self.model.copy(), int(self.evaluations)
 
     def describe(self):
         m = self.model
@@ -269,6 +272,7 @@ class Recipe:
     max_condition: float = None
     tasks: int = None
     sizes: dict = field(default_factory=dict)
+    temperatures: dict = field(default_factory=dict)
     note: str = ""
 
     RECIPE_FIELDS = ("components", "family", "start", "rule", "steps", "evaluations", "seconds", "temperature",
@@ -357,6 +361,14 @@ class Recipe:
             new.start = new.start.replace(**start_changes)
         new.validate()
         return new
+
+    def for_temperature(self, T):
+        """The recipe with the `temperatures` entry for T applied: the entry with the smallest key ≥ T (a setting
+        tested for temperatures up to that key), none if T is above every key."""
+        if not self.temperatures or callable(T):
+            return self
+        keys = sorted(k for k in self.temperatures if T <= k)
+        return self.override(**self.temperatures[keys[0]]) if keys else self
 
     def for_components(self, K):
         """The recipe with the `sizes` entry for K applied (and components = K)."""

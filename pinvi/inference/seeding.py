@@ -46,8 +46,8 @@ from pinvi.inference.starts import box_points, check_components, family_class
 from pinvi.linalg import cholesky, covariance_factor_of_precision, solve_lower, solve_upper_t
 from pinvi.tasks import BoxSampler, FixedTask, draw_tasks, normalisation_of
 
-__all__ = ["box_scale", "candidates", "successes", "laplace_precision", "seed_mixture", "anchors", "task_response",
-           "seed_conditional"]
+__all__ = ["box_scale", "candidates", "successes", "laplace_precision", "seed_mixture", "alternative_problems",
+           "anchors", "task_response", "seed_conditional"]
 
 
 def _actuated_mask(problem):
@@ -104,19 +104,54 @@ def laplace_precision(problem, X, tj, cov_scale=0.25, base_width=0.4, edge_z=3.0
     return H + (1.0 / s ** 2)[:, :, None] * np.eye(X.shape[1])
 
 
+def alternative_problems(problem):
+    """For a target with a Uni-Gauss term π p_task + (1 − π) p_wide (the first one), the two problems with that
+    term's expert replaced by p_task (objective met) and by p_wide (objective abandoned): the product target is the
+    mixture π p̃_task + (1 − π) p̃_wide of the two, whose modes a start should cover. None without such a term."""
+    from pinvi.experts import UniGauss
+    from pinvi.target import Target, Term
+    target = problem.target
+    terms = list(getattr(target, "terms", ()))
+    which = next((i for i, t in enumerate(terms) if isinstance(t.expert, UniGauss)), None)
+    if which is None:
+        return None
+    t = terms[which]
+    out = []
+    for expert in (t.expert.expert, t.expert.wide):
+        new = list(terms)
+        new[which] = Term(t.transformation, expert, level=t.level, at=t.at, name=t.name)
+        tg = Target(target.robot, new, temperature=target.temperature, projector=target.projector,
+                    damping=target.damping, rcond=target.rcond, name=target.name)
+        out.append(replace(problem, target=tg))
+    return out
+
+
 def seed_mixture(problem, n_components, family="gaussian", seed=0, *, n_candidates=None, iters=10,
                  start_box=None, shrink=1.0, base_width=0.4, prior_scale=0.3, cov_scale=0.25, cov_factor=0.5,
-                 edge_z=3.0, edge_margin=0.1, return_info=False):
+                 edge_z=3.0, edge_margin=0.1, alternatives=False, return_info=False):
     """(mixture, evaluations) for a robot `problem` (a `pinvi.problems.Problem`); see the module docstring.
 
     n_candidates: starts to project (default 2K); iters: LM iterations; start_box, shrink, base_width:
     where the starts are drawn; prior_scale (scalar or (D,)): the pull towards the start, as a fraction
-    of the box width; cov_scale, cov_factor, edge_z, edge_margin: the component covariances.
+    of the box width; cov_scale, cov_factor, edge_z, edge_margin: the component covariances; alternatives: for
+    a target with a Uni-Gauss term, half of the components are seeded on the problem with the objective met and
+    half with it abandoned (`alternative_problems`; n_candidates starts each, evaluations of both counted), equal
+    weights.
     With return_info=True also a dict: X (projected candidates), success (their checks), log_prob,
     picked (indices of the components' means among them), n_success, seconds.
     """
     check_components(n_components)
     family_class(family)
+    if alternatives and n_components > 1 and alternative_problems(problem) is not None:
+        options = dict(n_candidates=n_candidates or 2 * n_components, iters=iters, start_box=start_box, shrink=shrink,
+                       base_width=base_width, prior_scale=prior_scale, cov_scale=cov_scale, cov_factor=cov_factor,
+                       edge_z=edge_z, edge_margin=edge_margin)
+        met, abandoned = alternative_problems(problem)
+        k = n_components // 2
+        qa, ea = seed_mixture(met, k, family, seed, **options)
+        qb, eb = seed_mixture(abandoned, n_components - k, family, seed, **options)
+        mixture = family_class(family)(np.vstack([qa.means, qb.means]), chol=np.vstack([qa.chol, qb.chol]))
+        return (mixture, ea + eb, {}) if return_info else (mixture, ea + eb)
     if not (cov_scale > 0 and cov_factor > 0):
         raise ValueError("cov_scale and cov_factor must be positive")
     t0 = time.perf_counter()

@@ -32,7 +32,7 @@ DESCRIPTIONS = {
     "talos34f": (34, "q(x | y): Talos left-foot placement y = (dx, dy, dyaw) (conditional)"),
 }
 
-__all__ = ["PROBLEMS", "DESCRIPTIONS", "make_problem", "describe", "Problem", "ConditionalProblem", "CDF_MARGIN",
+__all__ = ["PROBLEMS", "BENCHMARKS", "CONDITIONAL", "DESCRIPTIONS", "make_problem", "describe", "Problem", "ConditionalProblem", "CDF_MARGIN",
            "radius", "gaussian_check", "rotation_check", "box_check", "soft_box_term", "unmet_objectives",
            "talos34_terms", "talos_box", "TALOS_START", "LEFT_SOLE", "RIGHT_SOLE", "SUPPORT", "TALOS_GRIPPER",
            "HIERARCHY_GRIPPER", "PLANAR4_GOALS", "PLANAR4_PRIOR_STD"]

@@ -174,9 +174,9 @@ TALOS_START = dict(base_box=((-0.1, -0.1, -0.6, -0.3, -0.3, -0.3), (0.1, 0.1, 0.
 def talos34_recipe():
     """Projected seeding (2K Sobol starts, the Talos start box and pull, 10 LM steps, Laplace covariances), then
     whitened Adam relative to the starting factors (S = 10; factors 0.05, means 0.01, weights fixed), 600 steps."""
-    return Recipe(components=50, start=SeededStart(**TALOS_START),
-                  rule=WhitenedAdam(samples=10, rewhiten_every=0, lr={"means": 0.01, "chol_raw": 0.05, "logits": 0.0}),
-                  steps=600, weight_freeze=1.0, note="provisional")
+    refine = WhitenedAdam(samples=10, rewhiten_every=0, lr={"means": 0.01, "chol_raw": 0.05, "logits": 0.0})
+    return Recipe(components=50, start=SeededStart(**TALOS_START), rule=refine, steps=600, weight_freeze=1.0,
+                  temperatures={0.5: dict(steps=100, rule=refine)}, note="provisional")
 
 
 def talos_figures(problem, model, X, ok, rng):
@@ -265,9 +265,11 @@ HIERARCHY_GRIPPER = np.array([0.1, 1.0, 1.0])
 
 
 def hierarchy_recipe():
-    """Projected seeding, plain Adam with small steps (0.005 on the means and factors: the default 0.05 overshoots
-    the narrow 34-D target), K = 8, S = 10, 400 steps."""
-    return Recipe(components=8, start=SeededStart(), rule=Adam(samples=10, lr={"means": 0.005, "chol_raw": 0.005}),
+    """Projected seeding, half of the components with the gripper objective met and half with it abandoned (the
+    Uni-Gauss expert's two parts), plain Adam with small steps (0.005 on the means and factors: the default 0.05
+    overshoots the narrow 34-D target), K = 8, S = 10, 400 steps."""
+    return Recipe(components=8, start=SeededStart(alternatives=True),
+                  rule=Adam(samples=10, lr={"means": 0.005, "chol_raw": 0.005}),
                   steps=400, reseed_every=50,
                   note="fig:COM_secondary (b) Uni-Gauss: share primary 0.90, −ELBO −113.8")
 

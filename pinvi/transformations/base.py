@@ -4,14 +4,18 @@ A transformation says what it needs from Pinocchio (`needs`) and computes its va
 shared `Kinematics` cache (`evaluate`), so that the kinematics of a batch are computed once for all terms.
 """
 
+from abc import ABC, abstractmethod
+
 import numpy as np
 
 from pinvi.robot.kinematics import Kinematics, Needs
 
 
-class Transformation:
-    """Base class. Subclasses set `dim`, implement `needs(robot)`, `value(kin)` and `jacobian_v(kin)`
-    (the Jacobian with respect to the tangent v at q), and may implement a cheaper `vjp_v(kin, w)`.
+class Transformation(ABC):
+    """The contract of a transformation (as pink's tasks): subclasses set `dim` (or compute it in `needs`),
+    implement `needs(robot)`, `value(kin)` and `jacobian_v(kin)` (the Jacobian with respect to the tangent v at q),
+    and may implement a cheaper `vjp_v(kin, w)`. `output_dim(robot)` gives the output dimension on a robot without
+    building a target.
 
     The chart Jacobian is dT/dx = (dT/dv)(dq/dx): `evaluate` composes it; `vjp` pulls a cotangent back to v
     and composes the resulting vector only, which is what a target's gradient needs.
@@ -24,13 +28,18 @@ class Transformation:
         """What the kinematics cache must compute; also validates names against the robot."""
         return Needs()
 
-    def value(self, kin):
-        """T at the batch: (N, dim)."""
-        raise NotImplementedError
+    def output_dim(self, robot) -> int:
+        """The output dimension d of T on `robot` (validates the transformation's names against it)."""
+        self.needs(robot)
+        return int(self.dim)
 
-    def jacobian_v(self, kin):
+    @abstractmethod
+    def value(self, kin) -> np.ndarray:
+        """T at the batch: (N, dim)."""
+
+    @abstractmethod
+    def jacobian_v(self, kin) -> np.ndarray:
         """dT/dv at the batch: (N, dim, nv)."""
-        raise NotImplementedError
 
     def vjp_v(self, kin, cotangent):
         """cotangentᵀ dT/dv: (N, nv)."""

@@ -30,6 +30,16 @@ class JointCoordinates(Transformation):
         self.needs(robot)
         return self._idx
 
+    def value(self, kin):
+        return self.evaluate(kin, jacobian=False)[0]
+
+    def jacobian_v(self, kin):
+        """dx_I/dv: a selection of the 1-DoF joints' tangent coordinates (dq_i = dv_i for such joints)."""
+        idx = self.indices(kin.robot)
+        J = np.zeros((kin.N, len(idx), kin.robot.nv))
+        J[:, np.arange(len(idx)), idx] = 1.0
+        return J
+
     def evaluate(self, kin, jacobian=True):
         idx = self.indices(kin.robot)
         if kin.X is not None and not jacobian:

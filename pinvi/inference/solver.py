@@ -87,6 +87,7 @@ def plan(problem, *, components=None, family=None, budget=None, temperature=None
         raise ValueError(f"recipe must be a pinvi.inference.recipes.Recipe, got {type(recipe).__name__}")
     if components is not None:
         recipe = recipe.for_components(components)
+    recipe = recipe.for_temperature(temperature if temperature is not None else recipe.temperature)
     if isinstance(budget, Budget):
         settings.update(steps=budget.steps, evaluations=budget.evaluations, seconds=budget.seconds)
     elif budget is not None:
@@ -169,7 +170,7 @@ def solve(problem, *, components=None, family=None, budget=None, temperature=Non
                  start_evaluations=start_evaluations, start_seconds=start_seconds, label=label)
     result.settings.update(problem=name, seed=seed, recipe=recipe.describe(), note=recipe.note)
     result.recipe = recipe
-    if evaluate and result.steps > 0:
+    if evaluate:
         t = time.perf_counter()
         try:
             if hasattr(problem, "evaluate"):

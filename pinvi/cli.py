@@ -26,38 +26,31 @@ class UsageError(Exception):
     pass
 
 
-def _positive_int(name):
+def _number(name, kind, low, strict):
+    """An argparse type: a finite `kind` (int or float) ≥ low (> low when strict), with a message naming `name`."""
+    what = {(int, 1, False): "at least 1", (int, 0, False): "a non-negative integer",
+            (float, 0, True): "a positive finite number"}[(kind, low, strict)]
+
     def parse(text):
         try:
-            v = int(text)
+            v = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be at least 1, got {v}")
+            raise argparse.ArgumentTypeError(f"{name} must be {what}, got {text!r}") from None
+        if not math.isfinite(v) or v < low or (strict and v == low):
+            raise argparse.ArgumentTypeError(f"{name} must be {what}, got {text!r}")
         return v
     return parse
 
 
-def _seed(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--seed must be a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"--seed must be a non-negative integer, got {v}")
-    return v
+def _positive_int(name):
+    return _number(name, int, 1, False)
 
 
 def _positive_float(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not math.isfinite(v) or v <= 0:
-            raise argparse.ArgumentTypeError(f"{name} must be a positive finite number, got {text!r}")
-        return v
-    return parse
+    return _number(name, float, 0, True)
+
+
+_seed = _number("--seed", int, 0, False)
 
 
 def _setting(text):

@@ -391,3 +391,70 @@ def test_bad_input_raises_clear_value_errors():
         m.sample(-1)
     # a single vector is a batch of one
     assert m.log_prob(np.zeros(3)).shape == (1,)
+
+
+# ------------------------------------------------------------------------------------------ damaged files
+@pytest.mark.parametrize("damage, message", [
+    ("missing", "does not exist"),
+    ("empty", "is empty"),
+    ("truncated", "truncated or corrupt"),
+    ("text", "truncated or corrupt"),
+    ("other-npz", "no 'family' field"),
+    ("unknown-family", "unknown model family 'student'"),
+    ("no-chol", r"lacks the field\(s\) \['chol'\] of a gaussian model"),
+    ("bad-shapes", "do not fit together"),
+    ("no-gates", "lacks the field"),
+])
+def test_load_names_the_file_and_what_is_wrong(tmp_path, damage, message):
+    from pinvi.distributions import ConditionalGaussianMixture, load
+    from pinvi.files import FileFormatError
+    path = tmp_path / "model.npz"
+    q = GaussianMixture(np.zeros((2, 3)))
+    q.save(path)
+    data = dict(np.load(path))
+    if damage == "missing":
+        path = tmp_path / "nothing.npz"
+    elif damage == "empty":
+        path.write_bytes(b"")
+    elif damage == "truncated":
+        path.write_bytes(path.read_bytes()[:100])
+    elif damage == "text":
+        path.write_text("family = gaussian\n")
+    elif damage == "other-npz":
+        np.savez(path, x=np.zeros(3))
+    elif damage == "unknown-family":
+        np.savez(path, **{**data, "family": np.array("student")})
+    elif damage == "no-chol":
+        np.savez(path, **{k: v for k, v in data.items() if k != "chol"})
+    elif damage == "bad-shapes":
+        np.savez(path, **{**data, "means": np.zeros((3, 3))})
+    else:
+        ConditionalGaussianMixture(np.zeros((2, 3)), task_dim=1).save(path)
+        data = dict(np.load(path))
+        np.savez(path, **{k: v for k, v in data.items() if k != "gate_A"})
+    with pytest.raises(FileFormatError, match=message) as e:
+        load(path)
+    assert path.name in str(e.value)
+
+
+def test_save_is_atomic_and_keeps_the_name(tmp_path):
+    q = GaussianMixture(np.zeros((2, 3)))
+    q.save(tmp_path / "model")                        # no suffix: kept as given
+    assert (tmp_path / "model").exists() and not (tmp_path / "model.npz").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["model"]      # no temporary file left behind
+    from pinvi.distributions import load
+    np.testing.assert_array_equal(load(tmp_path / "model").means, q.means)
+
+
+def test_model_state_round_trip_is_bit_exact_for_every_family():
+    from pinvi.distributions import ConditionalGaussianMixture, model_from_state, model_state
+    rng = np.random.default_rng(3)
+    L = np.tril(rng.normal(size=(2, 3, 3)) * 0.3, -1) + np.diag(np.exp(rng.normal(size=3)))
+    for m in (GaussianMixture(rng.normal(size=(2, 3)), chol=L),
+              BananaMixture(rng.normal(size=(2, 3)), chol=L, kappa=rng.normal(size=(2, 2))),
+              ConditionalGaussianMixture(rng.normal(size=(2, 3)), W=rng.normal(size=(2, 3, 2)), chol=L,
+                                         gate="gaussian", y_shift=[0.1, 0.2], y_scale=[2.0, 3.0])):
+        back = model_from_state(model_state(m))
+        assert type(back) is type(m)
+        for k, v in m.params.items():
+            np.testing.assert_array_equal(back.params[k], v)

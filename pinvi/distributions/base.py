@@ -48,6 +48,19 @@ _MIN_ROWS = 64                    # ... but at least this many rows (long inner 
 _METADATA_KEYS = ("problem", "seed", "q_ref")
 
 
+def mixture_terms(A, LinvT, Z, grad=True):
+    """For the weighted component log-densities A (K, N) = log π_j + log q_j(x_n) of a block of points and their
+    whitened residuals Z (K, D, N) (y_j = L_j z_j): log q (N,), and, if grad, the responsibilities R (K, N) and
+    Gh (K, D, N) = r_nj ∂ log q_j(x_n)/∂y = −r_nj L_j⁻ᵀ z_nj (the per-component pull-back of ∇ log q)."""
+    v = logsumexp(A, axis=0)
+    if not grad:
+        return v, None, None
+    R = np.exp(A - v)
+    Gh = LinvT @ Z
+    Gh *= -R[:, None, :]
+    return v, R, Gh
+
+
 def check_metadata(metadata):
     """The metadata of a model file (problem str, seed int, q_ref 1-D array), checked; None entries dropped."""
     out = {}
@@ -99,6 +112,15 @@ class ParameterStore:
             self._params[key][...] = value
 
     _STRUCTURE = ()              # attributes besides params and metadata that define a model (checkpoints)
+    location_keys = ("means",)   # the parameters that place the components ((K, D, ...) arrays), the first (K, D)
+
+    @property
+    def n_components(self):
+        return self._params[self.location_keys[0]].shape[0]
+
+    @property
+    def dim(self):
+        return self._params[self.location_keys[0]].shape[1]
 
     def structure(self):
         """The attributes besides `params` and `metadata` that define the model (`pinvi.distributions.io`)."""
@@ -251,14 +273,6 @@ class Mixture(ParameterStore, ABC):
     # ------------------------------------------------------------------ parameters (see ParameterStore)
 
     @property
-    def n_components(self):
-        return self._params["means"].shape[0]
-
-    @property
-    def dim(self):
-        return self._params["means"].shape[1]
-
-    @property
     def logits(self):
         return self._params["logits"]
 
@@ -392,14 +406,9 @@ class Mixture(ParameterStore, ABC):
         LinvT = np.ascontiguousarray(Linv.transpose(0, 2, 1))
         for sl in self._chunks(N):
             lq, Z, uc = self._comp_terms(XT[:, sl], factors, P)
-            A = lw[:, None] + lq
-            v = logsumexp(A, axis=0)
-            log_q[sl] = v
+            log_q[sl], R, Gh = mixture_terms(lw[:, None] + lq, LinvT, Z, grad)
             if not grad:
                 continue
-            R = np.exp(A - v)
-            Gh = LinvT @ Z
-            Gh *= -R[:, None, :]                                  # r_nj ∂ log q_j(x_n)/∂y
             w = None if wn is None else wn[sl]
             gx[:, sl], sc = self.unwarp_vjp(Gh, uc, P, w)
             if wn is not None:
@@ -504,7 +513,6 @@ class Mixture(ParameterStore, ABC):
 
     _STRUCTURE = ("covariance_type",)
     weight_keys = ("logits",)
-    location_keys = ("means",)
 
     def relocate(self, rows, sources, X, Y=None):
         """Move components `rows` to the points X (one per row), each with the factor and family parameters of

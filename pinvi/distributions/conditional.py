@@ -36,12 +36,12 @@ File format (`save` / `load`, an .npz; plain y units, so the file is usable with
 """
 
 import numpy as np
-from scipy.special import log_softmax, logsumexp
+from scipy.special import log_softmax
 
 from ..errors import check_batch, check_finite
 from ..files import FileFormatError
 from ..linalg import chol_from_raw, chol_raw_from, chol_raw_grad, tri_inv
-from .base import LOG_2PI, ParameterStore, check_metadata
+from .base import LOG_2PI, ParameterStore, check_metadata, mixture_terms
 from .gaussian import GaussianMixture
 
 GATES = ("softmax", "gaussian")
@@ -151,14 +151,6 @@ class ConditionalGaussianMixture(ParameterStore):
     def gate_keys(self):
         """The names of the gates' parameters in `params`."""
         return [k for k in GATE_KEYS if k in self._params]
-
-    @property
-    def n_components(self):
-        return self._params["c"].shape[0]
-
-    @property
-    def dim(self):
-        return self._params["c"].shape[1]
 
     @property
     def task_dim(self):
@@ -301,14 +293,9 @@ class ConditionalGaussianMixture(ParameterStore):
             Z = Linv @ XT[:, sl]
             Z -= LinvMu[:, :, ix] if few else np.einsum("kab,mkb->kam", Linv, self.means_at(Yt_u[ix]))
             lq = const - 0.5 * np.einsum("kdn,kdn->kn", Z, Z)
-            A = logh_u[ix].T + lq
-            v = logsumexp(A, axis=0)
-            log_q[sl] = v
+            log_q[sl], R, Gh = mixture_terms(logh_u[ix].T + lq, LinvT, Z, grad)   # Gh: ∂ log q/∂x via component j
             if not grad:
                 continue
-            R = np.exp(A - v)
-            Gh = LinvT @ Z
-            Gh *= -R[:, None, :]                                          # = ∂ log q / ∂x through component j
             gx[:, sl] = Gh.sum(0)
             if wn is not None:
                 w = wn[sl]

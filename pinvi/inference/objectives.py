@@ -69,6 +69,28 @@ def draw_eta(mixture, n_samples, rng=None):
     return rng.standard_normal((mixture.n_components, int(n_samples), mixture.dim))
 
 
+def _noise(eta, shape, n_samples, draw, what):
+    """The standard normal noise of an estimate: drawn (`draw(S)`) for S = n_samples, or the given eta checked
+    against `shape` (None marks the samples axis S ≥ 1, which must equal n_samples when both are given)."""
+    if eta is None:
+        if n_samples is None:
+            raise ValueError(f"give n_samples ({what}) or eta")
+        if isinstance(n_samples, (bool, np.bool_)) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+            raise ValueError(f"n_samples must be a positive int, got {n_samples!r}")
+        return draw(int(n_samples))
+    eta = np.asarray(eta, dtype=float)
+    axis = shape.index(None)
+    want = "(" + ", ".join("S" if d is None else str(d) for d in shape) + ")"
+    if eta.ndim != len(shape) or any(d is not None and e != d for e, d in zip(eta.shape, shape)) \
+            or eta.shape[axis] < 1:
+        raise ValueError(f"eta must have shape {want} with S >= 1, got {eta.shape}")
+    if n_samples is not None and eta.shape[axis] != n_samples:
+        raise ValueError(f"eta has {eta.shape[axis]} {what} but n_samples = {n_samples}")
+    if not np.all(np.isfinite(eta)):
+        raise NonFiniteError("eta (the noise) has non-finite entries")
+    return eta
+
+
 def checked_target_call(target, X, where, **kwargs):
     """(log p̃ (N,), ∇ log p̃ (N, D), seconds) at the samples X (N, D) from `target.log_prob_and_grad(X,
     **kwargs)`, checked: ValueError on wrong shapes, NonFiniteError naming `where(bad rows)` on a non-finite
@@ -120,21 +142,7 @@ def neg_elbo_and_grad(mixture, target, n_samples=None, rng=None, eta=None, score
     t0 = time.perf_counter()
     _check_target(mixture, target)
     K, D = mixture.n_components, mixture.dim
-    if eta is None:
-        if n_samples is None:
-            raise ValueError("give n_samples (samples per component) or eta")
-        if isinstance(n_samples, (bool, np.bool_)) or not isinstance(n_samples, (int, np.integer)) \
-                or n_samples < 1:
-            raise ValueError(f"n_samples must be a positive int, got {n_samples!r}")
-        eta = draw_eta(mixture, n_samples, rng)
-    else:
-        eta = np.asarray(eta, dtype=float)
-        if eta.ndim != 3 or eta.shape[0] != K or eta.shape[2] != D or eta.shape[1] < 1:
-            raise ValueError(f"eta must have shape ({K}, S, {D}) with S >= 1, got {eta.shape}")
-        if n_samples is not None and eta.shape[1] != n_samples:
-            raise ValueError(f"eta has {eta.shape[1]} samples per component but n_samples = {n_samples}")
-        if not np.all(np.isfinite(eta)):
-            raise NonFiniteError("eta (the noise) has non-finite entries")
+    eta = _noise(eta, (K, None, D), n_samples, lambda S: draw_eta(mixture, S, rng), "samples per component")
     S = eta.shape[1]
     N = K * S
     mixture.check_params_finite()
@@ -258,21 +266,8 @@ def conditional_neg_elbo_and_grad(model, target, Y, n_samples=None, rng=None, et
     _check_conditional_target(model, target)
     Y = model.check_y(Y, name="Y")
     Ny, K, D = Y.shape[0], model.n_components, model.dim
-    if eta is None:
-        if n_samples is None:
-            raise ValueError("give n_samples (samples per task and component) or eta")
-        if isinstance(n_samples, (bool, np.bool_)) or not isinstance(n_samples, (int, np.integer)) \
-                or n_samples < 1:
-            raise ValueError(f"n_samples must be a positive int, got {n_samples!r}")
-        eta = draw_eta_conditional(model, Ny, n_samples, rng)
-    else:
-        eta = np.asarray(eta, dtype=float)
-        if eta.ndim != 4 or eta.shape[:2] != (Ny, K) or eta.shape[3] != D or eta.shape[2] < 1:
-            raise ValueError(f"eta must have shape ({Ny}, {K}, S, {D}) with S >= 1, got {eta.shape}")
-        if n_samples is not None and eta.shape[2] != n_samples:
-            raise ValueError(f"eta has {eta.shape[2]} samples per component but n_samples = {n_samples}")
-        if not np.all(np.isfinite(eta)):
-            raise NonFiniteError("eta (the noise) has non-finite entries")
+    eta = _noise(eta, (Ny, K, None, D), n_samples, lambda S: draw_eta_conditional(model, Ny, S, rng),
+                 "samples per task and component")
     S = eta.shape[2]
     M = Ny * K * S
     model.check_params_finite()

@@ -190,29 +190,21 @@ class SeededStart(Start):
 
 
 @dataclass
-class ConditionalSeededStart(Start):
-    """Projected anchors with their linear response to y and local gates (`seeding.seed_conditional`)."""
+class ConditionalSeededStart(SeededStart):
+    """Projected anchors with their linear response to y and local gates (`seeding.seed_conditional`); the
+    seeding options of `SeededStart` (but `alternatives`) and the gates'."""
     gate: str = "softmax"
     gate_width: float = 0.5
-    n_candidates: int = None
-    iters: int = 10
-    start_box: object = None
-    shrink: float = 1.0
-    base_width: float = 0.4
-    prior_scale: object = 0.3
-    cov_scale: float = 0.25
-    cov_factor: float = 0.5
-    edge_z: float = 3.0
-    edge_margin: float = 0.1
-    base_box: object = None
-    joint_prior_scale: dict = None
     name = "seeded"
     conditional = True
 
     def build(self, problem, n_components, family, seed):
         if family not in (None, "gaussian", "conditional_gaussian"):
             raise ValueError(f"a conditional model has Gaussian components, not {family!r}")
-        return seeding.seed_conditional(problem, n_components, seed=seed, **_resolve_seeding(problem, self.options()))
+        if self.alternatives:
+            raise ValueError("alternatives are for unconditional starts")
+        options = {k: v for k, v in self.options().items() if k != "alternatives"}
+        return seeding.seed_conditional(problem, n_components, seed=seed, **_resolve_seeding(problem, options))
 
 
 @dataclass

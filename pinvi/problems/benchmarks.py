@@ -267,11 +267,12 @@ HIERARCHY_GRIPPER = np.array([0.1, 1.0, 1.0])
 def hierarchy_recipe():
     """Projected seeding, half of the components with the gripper objective met and half with it abandoned (the
     Uni-Gauss expert's two parts), plain Adam with small steps (0.005 on the means and factors: the default 0.05
-    overshoots the narrow 34-D target), K = 8, S = 10, 400 steps."""
+    overshoots the narrow 34-D target), K = 8, S = 10, 800 steps (400 steps: −ELBO −102 to −112 over seeds 0-2;
+    800: −114.9 to −116.3)."""
     return Recipe(components=8, start=SeededStart(alternatives=True),
                   rule=Adam(samples=10, lr={"means": 0.005, "chol_raw": 0.005}),
-                  steps=400, reseed_every=50,
-                  note="fig:COM_secondary (b) Uni-Gauss: share primary 0.90, −ELBO −113.8")
+                  steps=800, reseed_every=50,
+                  note="fig:COM_secondary (b) Uni-Gauss: share primary 0.89-0.90, −ELBO −114.9 to −116.3 (seeds 0-2)")
 
 
 def hierarchy_figures(problem, model, X, ok, rng):

@@ -18,7 +18,8 @@ RANK = {
     "evaluation": 7,
     "problems": 8,
     "figures": 9,
-    "cli": 10,
+    "commands": 10,
+    "cli": 11,
 }
 # what may not import the robot layer at all: an expert is a density on a vector, a mixture a density on a chart
 ROBOT_FREE = {"experts", "distributions", "tasks"}
@@ -91,3 +92,14 @@ def test_the_layering_test_catches_a_downstream_import(tmp_path):
     found = list(_imports(f, ("robot", "x")))
     assert (["inference", "loop"], ["run"]) in found
     assert any(names and names[0].startswith("_") for _, names in found)
+
+
+def test_every_sub_package_is_in_the_distribution():
+    """setup.cfg lists every sub-package (a non-editable install would miss one that it does not)."""
+    import configparser
+    root = Path(pinvi.__file__).parent
+    cfg = configparser.ConfigParser()
+    cfg.read(root.parent / "setup.cfg")
+    listed = set(cfg["options"]["packages"].split())
+    found = {".".join(("pinvi",) + p.parent.relative_to(root).parts) for p in root.rglob("__init__.py")}
+    assert "pinvi.inference" in found and found <= listed, sorted(found - listed)

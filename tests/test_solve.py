@@ -108,7 +108,7 @@ def test_an_objective_no_sample_meets_is_flagged():
                 recipe=p7.recipe)
     r = solve(p, components=3, steps=20, progress=False)
     assert r.metrics["unmet"] == ["gripper"] and r.metrics["success_rate"] == 0.0
-    from pinvi.cli import _summary
+    from pinvi.commands.fit import _summary
     assert "WARNING: no sample meets gripper" in _summary(r.metrics)
 
 

@@ -1,0 +1,150 @@
+"""`pinvi fit` (fit a problem with its tested recipe; write model, metrics, history, figure) and `pinvi problems`."""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from pinvi.commands.common import (UsageError, json_default, positive_float, positive_int, seed, setting,
+                                   writable_folder)
+
+
+def _problem_lines():
+    from pinvi.problems import PROBLEMS, describe, make_problem
+    lines = []
+    for name in PROBLEMS:
+        recipe = make_problem(name).recipe
+        lines.append(f"  {describe(name)}\n      recipe: {recipe.summary()}")
+    return "\n".join(lines)
+
+
+NAMES = ("fit", "problems")
+
+
+def run(args):
+    return list_problems() if args.command == "problems" else run_fit(args)
+
+
+def add_parsers(sub, with_help=False):
+    """The `fit` and `problems` sub-commands (`with_help`: list every problem's recipe in fit's --help)."""
+    with_problems = with_help
+    epilog = ("Each problem's defaults are its tested recipe (the cost is its budget of target evaluations or "
+              "steps; a Talos evaluation costs about 0.1 ms):\n" + _problem_lines()) if with_problems else \
+        "`pinvi problems` lists the problems with their recipes."
+    f = sub.add_parser("fit", help="fit a problem with its tested recipe; write model, metrics, history, figure",
+                       description="Fit PROBLEM with its tested recipe (start, update rule, schedule, budget); every "
+                       "option overrides one setting of the recipe.", epilog=epilog,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    f.add_argument("problem", nargs="?", default="line2d", help="problem name (default: line2d)")
+    f.add_argument("--components", "-K", type=positive_int("--components"), help="mixture components")
+    f.add_argument("--family", choices=["gaussian", "banana"], help="component family")
+    f.add_argument("--steps", type=positive_int("--steps"), help="optimiser steps (replaces the recipe's budget)")
+    f.add_argument("--evaluations", type=positive_int("--evaluations"),
+                   help="target evaluations of the whole fit, the start's included (replaces the recipe's budget)")
+    f.add_argument("--samples", type=positive_float("--samples"), help="samples per component and step")
+    f.add_argument("--temperature", "-T", type=positive_float("--temperature"),
+                   help="fit p̃^(1/T) (T < 1 sharpens the target: fewer failures, less spread; default 1)")
+    f.add_argument("--seed", type=seed, default=0, help="seed of the start and the fit (default 0)")
+    f.add_argument("--start", choices=["box", "em", "climbed", "seeded"], help="the start instead of the recipe's")
+    f.add_argument("--rule", choices=["adam", "whitened", "iblr"], help="the update rule instead of the recipe's")
+    f.add_argument("--set", type=setting, action="append", default=[], metavar="KEY=VALUE",
+                   help="any other recipe setting (VALUE as JSON), e.g. --set lr='{\"means\": 0.01}' --set "
+                        "splits='[0.3, 0.6]'; an unknown KEY lists the valid ones")
+    f.add_argument("--out", help="output folder (default: pinvi-out/PROBLEM)")
+    f.add_argument("--time-budget", type=positive_float("--time-budget"),
+                   help="stop the fit after this many seconds (the start included); a normal end")
+    f.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz (it must belong to "
+                   "the same problem, recipe and seed)")
+    f.add_argument("--quiet", action="store_true", help="no progress lines")
+    sub.add_parser("problems", help="list the problems with their dimension, description and recipe")
+
+
+def _overrides(args):
+    settings = dict(args.set)
+    for key in ("steps", "evaluations", "samples", "start", "rule"):
+        v = getattr(args, key)
+        if v is not None:
+            if key in settings:
+                raise UsageError(f"--{key} and --set {key}=... both given")
+            settings[key] = v
+    if args.samples is not None and float(args.samples).is_integer():
+        settings["samples"] = int(args.samples)
+    if args.time_budget is not None:
+        settings["seconds"] = args.time_budget
+    return settings
+
+
+def _summary(report):
+    keys = ("neg_elbo", "success_rate", "spread", "bc", "ovl", "gripper_error_mm", "neg_elbo_median")
+    text = ", ".join(f"{k} {report[k]:.4g}" for k in keys if isinstance(report.get(k), (int, float)))
+    if report.get("unmet"):
+        text += f"; WARNING: no sample meets {', '.join(report['unmet'])}"
+    if report.get("error"):
+        text += f"; {report['error']}"
+    return text
+
+
+def run_fit(args, out=None):
+    from pinvi.files import FolderLock, FolderLockedError, FileFormatError, atomic_write_text
+    from pinvi.inference.solver import plan, solve
+    from pinvi.problems import PROBLEMS, make_problem
+
+    out = out or sys.stderr
+    if args.problem not in PROBLEMS:
+        raise UsageError(f"unknown problem {args.problem!r}; problems: {', '.join(PROBLEMS)}")
+    problem = make_problem(args.problem)
+    conditional = hasattr(problem, "sampler")
+    if conditional and args.family is not None:
+        raise UsageError("a conditional problem's components are Gaussian: it takes no --family")
+    try:
+        recipe = plan(problem, components=args.components, family=args.family, temperature=args.temperature,
+                      **_overrides(args))
+    except (ValueError, KeyError) as exc:
+        raise UsageError(str(exc)) from None
+    folder = writable_folder(args.out or os.path.join("pinvi-out", args.problem))
+    try:
+        lock = FolderLock(folder).acquire()
+    except FolderLockedError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        t0 = time.perf_counter()
+        try:
+            result = solve(problem, recipe=recipe, seed=args.seed, progress=not args.quiet, out=out,
+                           checkpoint=folder / "checkpoint.npz", resume=args.resume)
+        except FileFormatError as exc:
+            raise UsageError(str(exc)) from None
+        model = result.model
+        report = {"problem": args.problem, "family": model.family, "components": model.n_components,
+                  "seed": args.seed, "status": result.status, "stopped": result.stopped, "steps": result.steps,
+                  "evaluations": result.evaluations, "start_evaluations": result.start_evaluations,
+                  "fit_seconds": result.seconds, "seconds": time.perf_counter() - t0, "recipe": result.settings["recipe"]}
+        report.update(result.metrics)
+        meta = {"problem": args.problem, "seed": args.seed, "q_ref": problem.robot.q_ref}
+        model.save(folder / "model.npz", metadata=meta)
+        result.save_history(folder / "history.csv")
+        atomic_write_text(folder / "metrics.json", json.dumps(report, indent=2, default=json_default) + "\n")
+        written = ["model.npz", "metrics.json", "history.csv"]
+        if not conditional:
+            from pinvi.errors import NonFiniteError
+            from pinvi.figures import fit_figure
+            try:
+                with np.errstate(all="ignore"):
+                    fit_figure(problem, model, result.history, folder / "figure.png", seed=args.seed)
+                written.append("figure.png")
+            except (NonFiniteError, ValueError, np.linalg.LinAlgError) as exc:
+                print(f"pinvi fit: figure.png not written: {exc}", file=out)
+        print(f"pinvi fit {args.problem}: done in {report['seconds']:.1f} s ({result.evaluations} evaluations): "
+              f"{_summary(report)}; wrote {', '.join(written)} to {folder}", file=out, flush=True)
+        if result.stopped:
+            print(f"pinvi fit: {result.stopped}", file=out, flush=True)
+        return 3 if result.status == "non-finite" else 0
+    finally:
+        lock.release()
+
+
+def list_problems():
+    print(_problem_lines())
+    return 0

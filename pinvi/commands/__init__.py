@@ -1,8 +1,11 @@
-"""The sub-commands of `pinvi` (see `pinvi.cli`): each module registers its parsers (`add_parsers(sub,
-with_help)`) and runs them (`run(args)`); `COMMANDS` maps the module names to the modules and dispatches on
-`args.command`."""
+"""The sub-commands of `pinvi` (see `pinvi.cli`): every module of this package that defines `NAMES` (the command
+names it runs), `add_parsers(sub, with_help)` and `run(args)` is a sub-command; `COMMANDS` maps the module names
+to the modules (in the order of `ORDER`, then alphabetical) and dispatches on `args.command`."""
 
-from pinvi.commands import fit
+import importlib
+import pkgutil
+
+ORDER = ("fit",)
 
 
 class _Commands(dict):
@@ -13,6 +16,17 @@ class _Commands(dict):
         raise ValueError(f"no module runs the command {args.command!r}")
 
 
-COMMANDS = _Commands(fit=fit)
+def _discover():
+    names = [m.name for m in pkgutil.iter_modules(__path__) if m.name != "common"]
+    names.sort(key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
+    found = _Commands()
+    for name in names:
+        module = importlib.import_module(f"{__name__}.{name}")
+        if hasattr(module, "NAMES"):
+            found[name] = module
+    return found
+
+
+COMMANDS = _discover()
 
 __all__ = ["COMMANDS"]

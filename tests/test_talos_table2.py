@@ -40,10 +40,10 @@ def table2_quick(tmp_path_factory):
 
 # ------------------------------------------------------------------------------------------------ talos
 def test_talos_quick_outputs(talos_quick):
-    for name in ("runs.csv", "table.md", "figure.png", "models/vi_tiny_seed0.npz"):
+    for name in ("runs.csv", "table.md", "figure.png", "models/vi_T0.3_seed0.npz"):
         assert (talos_quick / name).stat().st_size > 0, name
     rows = _rows(talos_quick / "runs.csv")
-    assert [r["method"] for r in rows] == ["vi", "hmc-4", "hmc-50", "hmc-seeded"]
+    assert [r["method"] for r in rows] == ["vi-T0.3", "hmc-4", "hmc-50", "hmc-seeded"]
     for r in rows:
         for k in ("success", "spread", "spread_right_arm", "expected_log_p", "seconds"):
             assert math.isfinite(float(r[k])), (r["method"], k)
@@ -51,13 +51,17 @@ def test_talos_quick_outputs(talos_quick):
     vi = rows[0]
     assert math.isfinite(float(vi["neg_elbo"])) and float(vi["neg_elbo_stderr"]) > 0
     assert int(vi["components"]) == 10 and int(vi["steps"]) == 40
-    # the quick VI (K = 10, 40 steps) reliably reaches ≥ 0.85 success (seen: 0.94) and a wide spread
+    # the quick VI (K = 10, 40 steps at T = 0.3) reliably reaches ≥ 0.85 success (seen: 0.94) and a wide spread,
+    # wider than HMC's from half_sitting in the same few iterations
     assert float(vi["success"]) >= 0.85
     assert float(vi["spread"]) >= 0.55 and float(vi["spread"]) > float(rows[1]["spread"])
-    # evaluations: seeding 2K starts × 11 evaluations + 40 steps × K × S
+    # evaluations: the recipe's seeding (2K starts × 11 evaluations) + 40 steps × K × S
     assert int(vi["evaluations"]) == 20 * 11 + 40 * 10 * 10
+    # the table holds the measured figures of the runs (medians over one seed = the run's own)
     text = (talos_quick / "table.md").read_text()
-    assert "0.949" in text and "0.66" in text and "| tiny | vi |" in text and "gmmvi" in text
+    row = next(line for line in text.splitlines() if line.startswith("| 0.3 | vi-T0.3 |"))
+    assert f"{float(vi['success']):.3f}" in row and f"{float(vi['spread']):.3f}" in row
+    assert "whitened steps" in text                             # the recipe as run is stated
 
 
 def test_talos_vi_is_deterministic(tmp_path):

@@ -97,9 +97,10 @@ def test_the_layering_test_catches_a_downstream_import(tmp_path):
 def test_every_sub_package_is_in_the_distribution():
     """setup.cfg lists every sub-package (a non-editable install would miss one that it does not)."""
     import configparser
-    root = Path(pinvi.__file__).parent
+    checkout = Path(__file__).resolve().parents[1]              # the source tree (pinvi may be installed elsewhere)
+    root = checkout / "pinvi"
     cfg = configparser.ConfigParser()
-    cfg.read(root.parent / "setup.cfg")
+    assert cfg.read(checkout / "setup.cfg"), "setup.cfg not found beside tests/"
     listed = set(cfg["options"]["packages"].split())
     found = {".".join(("pinvi",) + p.parent.relative_to(root).parts) for p in root.rglob("__init__.py")}
     assert "pinvi.inference" in found and found <= listed, sorted(found - listed)

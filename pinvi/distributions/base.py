@@ -313,7 +313,7 @@ class Mixture(ParameterStore, ABC):
         L = self.chol
         return L @ L.transpose(0, 2, 1)
 
-    def factors(self):
+    def factors(self) -> tuple:
         """(L, L⁻¹, log diag L) with L⁻¹ lower-triangular."""
         L = self.chol
         logd = self._log_diag()
@@ -345,24 +345,24 @@ class Mixture(ParameterStore, ABC):
         return {"means": self._params["means"]}
 
     @abstractmethod
-    def warp(self, Y, P):
+    def warp(self, Y: np.ndarray, P: dict) -> tuple:
         """x = T(y) for base points Y (B, D, M), P from `component_columns`. Returns (X, cache for `warp_vjp`)."""
         raise NotImplementedError
 
     @abstractmethod
-    def warp_vjp(self, G, cache, P):
+    def warp_vjp(self, G: np.ndarray, cache, P: dict) -> tuple:
         """Given G = ∂ℓ/∂x (K, D, S): return (∂ℓ/∂y (K, D, S), dict of the gradients wrt the family's own
         parameters summed over the samples; 'means' excluded: its gradient is Σ_s G)."""
         raise NotImplementedError
 
     @abstractmethod
-    def unwarp(self, XT, P, Linv):
+    def unwarp(self, XT: np.ndarray, P: dict, Linv: np.ndarray) -> tuple:
         """z = L_k⁻¹ T_k⁻¹(x) for every component: XT (D, N), P columns (K, D, 1), Linv (K, D, D).
         Returns (Z (K, D, N), cache for `unwarp_vjp`)."""
         raise NotImplementedError
 
     @abstractmethod
-    def unwarp_vjp(self, Gy, cache, P, wn=None):
+    def unwarp_vjp(self, Gy: np.ndarray, cache, P: dict, wn: np.ndarray = None) -> tuple:
         """Given Gy = ∂ℓ/∂y (K, D, N) at fixed x (y = T_k⁻¹(x)): return (Σ_k ∂ℓ/∂x through component k,
         (D, N); and, if per-sample weights wn (N,) are given, the dict of Σ_n wn ∂ℓ/∂λ_k through T_k⁻¹
         for 'means' and the family's own parameters, else None)."""

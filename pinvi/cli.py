@@ -13,10 +13,17 @@ interrupted (rerun with --resume).
 """
 
 import argparse
+import os
 import sys
 
-from pinvi.commands import COMMANDS
-from pinvi.commands.common import UsageError
+# One BLAS thread: the arrays of a fit are many small batched products, which extra threads only slow down on a
+# small shared machine (a Talos fit under load took minutes with the default threads, 55 s with one). Set before
+# NumPy is imported; the environment wins if it says otherwise.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+from pinvi.commands import COMMANDS  # noqa: E402
+from pinvi.commands.common import UsageError  # noqa: E402
 
 
 def parser(with_help=None):

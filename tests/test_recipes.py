@@ -15,6 +15,8 @@ CASES = {
     "planar4": ("planar4", ["--evaluations", "300000", "-K", "64", "--set", "starts=512", "--set", "climb_steps=100"],
                 {"neg_elbo": (None, 13.0), "modes_total": (6, None)}),
     "talos34-T0.3": ("talos34", ["--temperature", "0.3"], {"success_rate": (0.95, None), "spread": (0.60, None)}),
+    # the full T = 1 recipe (about 45 s here): the acceptance figures of the one-solver issue
+    "talos34": ("talos34", [], {"neg_elbo": (None, -30.0), "success_rate": (0.80, None), "spread": (0.55, None)}),
     "panda7": ("panda7", ["--steps", "300"], {"success_rate": (0.9, None), "bc": (0.225, None)}),
     "bimanual5": ("bimanual5", ["--steps", "300"], {"success_rate": (0.85, None)}),
     "ik_projection": ("ik_projection", ["--steps", "300"], {"success_rate": (0.9, None)}),

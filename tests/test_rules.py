@@ -268,3 +268,80 @@ def test_iblr_fits_within_its_budget_and_splitting_keeps_the_fit():
     r = run(ELBO(t), q, IBLR(samples=4), Budget(evaluations=6000), hooks=[Split((0.5,))], seed=7, progress=False)
     assert q.n_components == 4 and r.evaluations <= 6000
     assert np.all(np.diff(r.history["evaluations"]) > 0) and r.history["components"][-1] == 4
+
+
+# ------------------------------------------------------------------------------------------ the talos pieces
+def test_the_spread_bonus_gradient_is_the_derivative_of_the_mixture_s_mean_joint_spread():
+    """∂(λ R)/∂μ_k · π_k with R = mean_j sd_j(q) from the mixture's moments, against central differences."""
+    rng = np.random.default_rng(4)
+    K, D = 4, 5
+    q = GaussianMixture(rng.normal(size=(K, D)), chol=_random_factor(rng, K, D), logits=rng.normal(size=K))
+    idx = np.array([0, 2, 3])
+    objective = ELBO(Curved(D), spread_bonus=3.0, spread_index=idx)
+
+    def R(flat):
+        m = flat.reshape(K, D)
+        w = q.weights
+        var = np.einsum("kii->ki", q.covariances)
+        mbar = w @ m
+        sd = np.sqrt(w @ (var + m ** 2) - mbar ** 2)
+        return 3.0 * np.mean(sd[idx])
+    fd = central_jacobian(R, q.means.ravel()).reshape(K, D)
+    analytic = q.weights[:, None] * objective.spread_gradient(q)
+    np.testing.assert_allclose(analytic, fd, rtol=1e-6, atol=1e-9)
+    assert np.all(analytic[:, [1, 4]] == 0) and np.abs(analytic).max() > 0.01
+    with pytest.raises(ValueError, match="spread_bonus"):
+        ELBO(Curved(D), spread_bonus=-1.0)
+
+
+def test_free_splits_shrink_the_freest_joint_and_keep_the_rest_of_each_component():
+    from pinvi.inference.hooks import split_free
+    rng = np.random.default_rng(5)
+    K, D = 3, 4
+    means = rng.normal(size=(K, D))
+    chol = _random_factor(rng, K, D)
+    chol[:, 2, 2] = 3.0                                      # coordinate 2 is the widest, given the others
+    m2, c2, lw2, parent = split_free(means, chol, np.log(np.full(K, 1 / K)), offset=1.15, shrink=0.67)
+    np.testing.assert_array_equal(parent, np.r_[np.arange(K), np.arange(K)])
+    np.testing.assert_allclose(np.exp(lw2).sum(), 1.0)
+    S = chol @ chol.transpose(0, 2, 1)
+    S2 = c2 @ c2.transpose(0, 2, 1)
+    for k in range(K):
+        s = np.sqrt(S[k, 2, 2])
+        np.testing.assert_allclose(m2[k] - means[k], 1.15 * S[k, :, 2] / s, atol=1e-12)     # along Σ e_j
+        np.testing.assert_allclose(m2[K + k], 2 * means[k] - m2[k], atol=1e-12)
+        np.testing.assert_allclose(np.sqrt(S2[k, 2, 2]), 0.67 * s, rtol=1e-10)            # its std shrinks
+        # the conditional structure of the others given x_j is kept: Σ_2 = Σ − (1 − shrink²) v vᵀ
+        v = S[k, :, 2] / s
+        np.testing.assert_allclose(S2[k], S[k] - (1 - 0.67 ** 2) * np.outer(v, v), atol=1e-10)
+
+
+def test_the_final_splits_run_once_after_the_budget_and_not_again_on_resume(tmp_path):
+    from pinvi.inference.hooks import FinalSplit
+    t = two_bumps()
+    ck = tmp_path / "ck.npz"
+
+    def fresh():
+        return GaussianMixture(np.array([[2.5, 0.3], [-2.5, 0.5]]), chol=np.broadcast_to(np.eye(2), (2, 2, 2)).copy())
+    q = fresh()
+    r = run(ELBO(t), q, IBLR(samples=4), Budget(steps=10), hooks=[FinalSplit(2)], progress=False, checkpoint=ck)
+    assert q.n_components == 8 and r.history["components"][-1] == 2 and r.evaluations == t.evaluations
+    q2 = fresh()
+    run(ELBO(t), q2, IBLR(samples=4), Budget(steps=10), hooks=[FinalSplit(2)], progress=False, checkpoint=ck,
+        resume=True)
+    assert q2.n_components == 8
+    np.testing.assert_array_equal(q2.means, q.means)
+    q3 = fresh()
+    run(ELBO(t), q3, IBLR(samples=4), Budget(steps=100, seconds=1e-9), hooks=[FinalSplit(2)], progress=False)
+    assert q3.n_components == 2                               # a time budget is not the end of the recipe
+
+
+def test_the_geometric_schedule_holds_then_decays_and_bad_schedules_are_refused():
+    from pinvi.inference.hooks import step_schedule
+    f = step_schedule({"kind": "geometric", "final": 0.01, "hold": 0.2})
+    assert f(0.0) == 1.0 and f(0.2) == 1.0 and f(1.0) == pytest.approx(0.01)
+    assert f(0.6) == pytest.approx(0.1)                      # halfway through the decay: √0.01
+    assert step_schedule(None)(0.7) == 1.0 and step_schedule(0.5)(1.0) == pytest.approx(0.5)
+    for bad in (0.0, 2.0, {"kind": "stairs", "final": 0.1}, {"final": 0.1, "hold": 1.0}, "cosine"):
+        with pytest.raises(ValueError, match="decay"):
+            step_schedule(bad)

@@ -19,14 +19,45 @@
 
 import numpy as np
 
-__all__ = ["Hook", "TemperatureSchedule", "WeightFreeze", "Reseed", "Split", "FactorRepair", "constant", "anneal",
-           "cosine", "split_components"]
+from pinvi.linalg import tri_inv
+
+__all__ = ["Hook", "TemperatureSchedule", "WeightFreeze", "Reseed", "Split", "FinalSplit", "FactorRepair",
+           "constant", "anneal", "cosine", "geometric", "step_schedule", "split_components", "split_free"]
 
 
 def cosine(fraction, final):
     """The step-size multiplier at `fraction` of the budget: a cosine from 1 to `final`."""
     f = min(max(float(fraction), 0.0), 1.0)
     return final + (1.0 - final) * 0.5 * (1.0 + np.cos(np.pi * f))
+
+
+def geometric(fraction, final, hold=0.0):
+    """The step-size multiplier at `fraction`: 1 over the first `hold` of the budget, then geometric to `final`."""
+    f = min(max(float(fraction), 0.0), 1.0)
+    if f <= hold:
+        return 1.0
+    return float(final ** ((f - hold) / (1.0 - hold)))
+
+
+def step_schedule(decay):
+    """The multiplier schedule fraction -> scale of a recipe's `decay`: None (constant), a number (a cosine to it),
+    or a dict {"kind": "cosine" | "geometric", "final": f, "hold": h} (hold: geometric only)."""
+    if decay is None:
+        return lambda f: 1.0
+    if isinstance(decay, (int, float)) and not isinstance(decay, bool):
+        final = float(decay)
+        kind, hold = "cosine", 0.0
+    elif isinstance(decay, dict) and set(decay) <= {"kind", "final", "hold"} and "final" in decay:
+        kind, final, hold = decay.get("kind", "cosine"), float(decay["final"]), float(decay.get("hold", 0.0))
+    else:
+        raise ValueError(f"decay must be None, a final multiplier in (0, 1], or a dict with kind, final, hold; got "
+                         f"{decay!r}")
+    if not (0 < final <= 1) or not (0 <= hold < 1) or kind not in ("cosine", "geometric"):
+        raise ValueError(f"decay: final must be in (0, 1], hold in [0, 1) and kind 'cosine' or 'geometric', got "
+                         f"{decay!r}")
+    if kind == "cosine":
+        return lambda f: cosine(f, final)
+    return lambda f: geometric(f, final, hold)
 
 
 def constant(temperature):
@@ -64,6 +95,10 @@ class Hook:
         return 0
 
     def after_step(self, ctx, model, objective, rule, info):
+        return 0
+
+    def after_run(self, model, objective, rule):
+        """Called once when the run ends normally (not on a non-finite stop); returns components changed."""
         return 0
 
     def state_dict(self):
@@ -172,6 +207,45 @@ class Split(Hook):
         self.done = int(state.get("split/done", 0))
 
 
+class FinalSplit(Hook):
+    """After the fit (no target evaluation): `times` times, every Gaussian component is split in two along its
+    freest coordinate among `index` (`split_free`: a two-piece fit of a box-like marginal, not moment-preserving)."""
+
+    def __init__(self, times=2, index=None, offset=1.15, shrink=0.67):
+        if isinstance(times, bool) or not isinstance(times, (int, np.integer)) or times < 0:
+            raise ValueError(f"the number of final splits must be a non-negative integer, got {times!r}")
+        if not (offset > 0 and 0 < shrink <= 1):
+            raise ValueError(f"the final split's offset must be positive and its shrink in (0, 1], got {offset}, "
+                             f"{shrink}")
+        self.times, self.index, self.offset, self.shrink, self.done = int(times), index, float(offset), \
+            float(shrink), 0
+
+    def settings(self):
+        return {"final_splits": self.times, "final_split_offset": self.offset, "final_split_shrink": self.shrink}
+
+    def after_run(self, model, objective, rule):
+        changed = 0
+        while self.done < self.times:
+            if model.family != "gaussian":
+                raise ValueError(f"component splitting needs a Gaussian mixture, got a {model.family} model")
+            D = model.dim
+            means, chol, logits, parent = split_free(model.means, model.chol, model.log_weights, self.index,
+                                                     self.offset, self.shrink)
+            raw = np.tril(chol, -1)
+            raw[:, np.arange(D), np.arange(D)] = np.log(np.diagonal(chol, axis1=1, axis2=2))
+            changed += model.n_components
+            model.replace_params({"logits": logits, "means": means, "chol_raw": raw})
+            rule.components_changed(model, parent=parent)
+            self.done += 1
+        return changed
+
+    def state_dict(self):
+        return {"final_split/done": np.array(self.done)}
+
+    def load_state_dict(self, state):
+        self.done = int(state.get("final_split/done", 0))
+
+
 class FactorRepair(Hook):
     def __init__(self, max_condition=1e8):
         if not max_condition > 1:
@@ -226,3 +300,33 @@ def split_components(means, chol, log_w, which=None, offset=0.6):
     parent = np.r_[np.arange(K), which]
     return (np.concatenate([new_means, means[which] - d]), np.concatenate([new_chol, L_c]),
             np.concatenate([new_lw, log_w[which] - np.log(2.0)]), parent)
+
+
+def split_free(means, chol, log_w, index=None, offset=1.15, shrink=0.67):
+    """Split every component in two along its freest coordinate: a two-piece fit of a box-like marginal.
+
+    For component k the coordinate j (among `index`, default all) with the largest conditional std
+    1/√((Σ_k⁻¹)_jj) is chosen (a joint the experts leave free: its Gaussian is then a one-piece fit of a box); with
+    s = √Σ_jj and v = Σ e_j / s (x_j moves, the other coordinates follow their regression on it) the children are
+    μ ± offset · v with covariance Σ − (1 − shrink²) v vᵀ (x_j's std becomes shrink · s) and half the weight each.
+    offset 1.15 and shrink 0.67 are the best two-component reverse-KL fit of a uniform with soft edges relative to
+    the best single Gaussian (the variance along x_j grows by 1.77: not moment-preserving, on purpose).
+    Returns (means, chol, log_w, parent) with the children of k at rows k and K + k (parent (2K,) maps rows to k).
+    """
+    means = np.asarray(means, dtype=float)
+    chol = np.asarray(chol, dtype=float)
+    log_w = np.asarray(log_w, dtype=float)
+    K, D = means.shape
+    idx = np.arange(D) if index is None else np.asarray(index, dtype=int)
+    Sig = chol @ chol.transpose(0, 2, 1)
+    Linv = tri_inv(chol)
+    prec_diag = np.einsum("kij,kij->kj", Linv, Linv)          # (Σ⁻¹)_jj = Σ_i (L⁻¹)_ij²
+    j = idx[np.argmax(1.0 / np.sqrt(prec_diag[:, idx]), axis=1)]
+    rows = np.arange(K)
+    s = np.sqrt(Sig[rows, j, j])
+    v = Sig[rows, :, j] / s[:, None]
+    Sc = Sig - (1.0 - shrink ** 2) * np.einsum("ki,kj->kij", v, v)
+    Lc = np.linalg.cholesky(0.5 * (Sc + Sc.transpose(0, 2, 1)))
+    d = offset * v
+    return (np.concatenate([means + d, means - d]), np.concatenate([Lc, Lc]),
+            np.concatenate([log_w, log_w]) - np.log(2.0), np.r_[rows, rows])

@@ -19,6 +19,8 @@ repair); one history row is written. Around the steps, in this one place:
   the last good step is kept, `stopped` says in which step and where it came from, `status` is "non-finite",
   and the results are returned (and checkpointed) as they are.
 * **Temperature**: the target's temperature is restored when the run ends, however it ends.
+* **After the run**: when the budget is spent (not after a time budget or a non-finite stop) every hook's
+  `after_run` runs once (e.g. `FinalSplit`); its state is checkpointed, so a resumed finished run does not repeat it.
 * **Checkpoints** (`checkpoint=path`, every `checkpoint_every` steps, at the end, and on Ctrl-C): the model's
   exact parameters, the rule's and hooks' state, the random state, the history and the counters, written
   atomically; `resume=True` continues from it bit-identically, after checking that it belongs to this run
@@ -36,7 +38,7 @@ import numpy as np
 from pinvi.distributions.io import model_from_state, model_state
 from pinvi.errors import NonFiniteError
 from pinvi.files import FileFormatError, atomic_write, read_npz, save_npz
-from pinvi.inference.hooks import cosine
+from pinvi.inference.hooks import step_schedule
 from pinvi.inference.rules import StepContext
 
 __all__ = ["Budget", "Result", "run", "HISTORY_KEYS", "CheckpointError", "read_checkpoint", "CHECKPOINT_FORMAT"]
@@ -205,16 +207,15 @@ def run(objective, model, rule, budget, *, hooks=(), decay=0.1, seed=0, progress
         start_seconds=0.0, label="pinvi"):
     """Fit `model` (updated in place) to `objective` with `rule` within `budget`; return a `Result`.
 
-    hooks: `pinvi.inference.hooks` objects; decay: final step-size multiplier of the cosine schedule (None:
-    constant); seed: the run's randomness (an int, or a sequence of ints); progress: print progress lines (to
+    hooks: `pinvi.inference.hooks` objects; decay: the step-size multiplier's schedule (`hooks.step_schedule`: a
+    final multiplier for a cosine, a dict for a geometric one, None: constant, or a callable fraction -> scale); seed: the run's randomness (an int, or a sequence of ints); progress: print progress lines (to
     `out`) every `progress_every` seconds; checkpoint / checkpoint_every / resume / signature: see the module
     docstring; start_evaluations, start_seconds: what the start cost (counted in the totals); label: the prefix
     of the progress lines.
     """
     if not isinstance(budget, Budget):
         raise ValueError(f"budget must be a pinvi.inference.loop.Budget, got {type(budget).__name__}")
-    if decay is not None and not (np.isfinite(decay) and 0 < decay <= 1):
-        raise ValueError(f"decay (the final step-size multiplier) must be in (0, 1] or None, got {decay!r}")
+    schedule = decay if callable(decay) else step_schedule(decay)
     checkpoint_every = _positive_int_or_none("checkpoint_every", checkpoint_every)
     out = out or sys.stderr
     hooks = list(hooks)
@@ -255,8 +256,7 @@ def run(objective, model, rule, budget, *, hooks=(), decay=0.1, seed=0, progress
             if budget.evaluations is not None and evals_fit + per_step > budget.evaluations:
                 break
             fraction = budget.fraction(step, evals_fit)
-            ctx = StepContext(step=step, fraction=fraction, rng=rng,
-                              lr_scale=1.0 if decay is None else cosine(fraction, decay))
+            ctx = StepContext(step=step, fraction=fraction, rng=rng, lr_scale=float(schedule(fraction)))
             good = _snapshot(model)
             try:
                 changed = sum(int(h.before_step(ctx, model, objective, rule) or 0) for h in hooks)
@@ -295,6 +295,9 @@ def run(objective, model, rule, budget, *, hooks=(), decay=0.1, seed=0, progress
                 stopped = f"time budget of {budget.seconds:g} s reached after step {step}"
                 status = "time budget"
                 break
+        if status == "completed":
+            for h in hooks:                                   # e.g. the final splits (no target evaluation)
+                h.after_run(model, objective, rule)
     except KeyboardInterrupt:
         save()
         raise
@@ -304,4 +307,4 @@ def run(objective, model, rule, budget, *, hooks=(), decay=0.1, seed=0, progress
     return Result(model, history, step, start_evaluations + evals_fit, total_seconds(), stopped, status,
                   start_evaluations, start_seconds, {"rule": rule.settings(), "budget": budget.as_dict(),
                                                      "hooks": {k: v for h in hooks for k, v in h.settings().items()},
-                                                     "decay": decay})
+                                                     "decay": None if callable(decay) else decay})

@@ -417,14 +417,42 @@ class _Objective:
 
 
 class ELBO(_Objective):
-    """The mixture −ELBO against `target` (see the module docstring)."""
+    """The mixture −ELBO against `target` (see the module docstring).
 
-    def __init__(self, target):
+    spread_bonus λ ≥ 0 (default 0): the fit maximises ELBO + λ R instead, R = the mean over the coordinates
+    `spread_index` (default all) of the mixture's per-coordinate standard deviation (from its moments), through the
+    component means: ∂R/∂μ_kj = π_k (μ_kj − μ̄_j) / (n sd_j). Reverse KL under-disperses a mixture of Gaussians
+    where the target is a flat box (a joint range nothing constrains: the best single Gaussian has 0.6-0.7 of a
+    uniform's width, and the components' means gather in the middle); the bonus pushes the means apart where that
+    is cheapest. The reported −ELBO never includes it.
+    """
+
+    def __init__(self, target, spread_bonus=0.0, spread_index=None):
         for name in ("dim", "log_prob", "log_prob_and_grad"):
             if not hasattr(target, name):
                 raise ValueError(f"target must have a {name!r} member (dim, log_prob, log_prob_and_grad, "
                                  f"exact_gradient), {type(target).__name__} has not")
+        if not (isinstance(spread_bonus, (int, float, np.floating)) and np.isfinite(spread_bonus)
+                and spread_bonus >= 0):
+            raise ValueError(f"spread_bonus must be a non-negative number, got {spread_bonus!r}")
         self.target = target
+        self.spread_bonus = float(spread_bonus)
+        self.spread_index = None if spread_index is None else np.asarray(spread_index, dtype=int)
+
+    def spread_gradient(self, model):
+        """∂(λ R)/∂μ_k / π_k (K, D): the bonus's pull on every component's mean (zero without a bonus)."""
+        K, D = model.n_components, model.dim
+        out = np.zeros((K, D))
+        if self.spread_bonus == 0.0:
+            return out
+        idx = np.arange(D) if self.spread_index is None else self.spread_index
+        w = model.weights
+        mu = model.means[:, idx]
+        var = np.einsum("kii->ki", model.covariances)[:, idx]
+        mbar = w @ mu
+        sd = np.sqrt(np.maximum(w @ (var + mu ** 2) - mbar ** 2, 1e-300))
+        out[:, idx] = self.spread_bonus * (mu - mbar) / (len(idx) * sd)
+        return out
 
     def check(self, model):
         if getattr(model, "family", None) not in ("gaussian", "banana"):
@@ -435,12 +463,16 @@ class ELBO(_Objective):
         return model.n_components * int(samples)
 
     def estimate(self, model, samples, rng, score=True):
-        return neg_elbo_and_grad(model, self.target, samples, rng=rng, score=score)
+        value, grads, info = neg_elbo_and_grad(model, self.target, samples, rng=rng, score=score)
+        if self.spread_bonus:
+            grads["means"] = grads["means"] - model.weights[:, None] * self.spread_gradient(model)
+        return value, grads, info
 
     def statistics(self, model, counts, rng):
         """Samples of every component (counts[k] of component k, component-major) with log p̃, log q and their
         gradients: dict X, eta, component, log_p, grad_log_p, log_q, grad_log_q, values m_k (K,), value
-        Σ π_k m_k, entropy, expected_log_p, evaluations. Gaussian mixtures only (no score, no path)."""
+        Σ π_k m_k, entropy, expected_log_p, evaluations, and mean_bonus (`spread_gradient`). Gaussian mixtures
+        only (no score, no path)."""
         K, D = model.n_components, model.dim
         counts = np.asarray(counts, dtype=int)
         comp = np.repeat(np.arange(K), counts)
@@ -458,6 +490,7 @@ class ELBO(_Objective):
         m = np.add.reduceat(log_q - log_p, starts) / counts
         return {"X": X, "eta": eta, "component": comp, "counts": counts, "starts": starts, "log_p": log_p,
                 "grad_log_p": grad_p, "log_q": log_q, "grad_log_q": grad_q, "values": m, "value": float(pi @ m),
+                "mean_bonus": self.spread_gradient(model),
                 "entropy": float(-(pi @ (np.add.reduceat(log_q, starts) / counts))),
                 "expected_log_p": float(pi @ (np.add.reduceat(log_p, starts) / counts)),
                 "evaluations": int(len(comp))}

@@ -32,7 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pinvi.inference import seeding, starts
-from pinvi.inference.hooks import FactorRepair, Reseed, Split, TemperatureSchedule, WeightFreeze, anneal, constant
+from pinvi.inference.hooks import (FactorRepair, FinalSplit, Reseed, Split, TemperatureSchedule, WeightFreeze, anneal,
+                                   constant, step_schedule)
 from pinvi.inference.rules import IBLR, RULES, Adam, UpdateRule, WhitenedAdam
 
 __all__ = ["Recipe", "Start", "BoxStart", "EMStart", "ClimbedStart", "SeededStart", "ConditionalSeededStart",
@@ -255,21 +256,28 @@ class Recipe:
     evaluations: int = None
     seconds: float = None
     temperature: object = 1.0
-    decay: float = 0.1
+    temper: float = 1.0
+    decay: object = 0.1
     weight_freeze: float = 0.2
     reseed_every: int = 0
     reseed_threshold: float = 1e-3
     splits: tuple = ()
     split_offset: float = 0.6
     max_condition: float = None
+    spread_bonus: float = 0.0
+    spread_joints: bool = True
+    final_splits: int = 0
+    final_split_offset: float = 1.15
+    final_split_shrink: float = 0.67
     tasks: int = None
     sizes: dict = field(default_factory=dict)
     temperatures: dict = field(default_factory=dict)
     note: str = ""
 
     RECIPE_FIELDS = ("components", "family", "start", "rule", "steps", "evaluations", "seconds", "temperature",
-                     "decay", "weight_freeze", "reseed_every", "reseed_threshold", "splits", "split_offset",
-                     "max_condition", "tasks")
+                     "temper", "decay", "weight_freeze", "reseed_every", "reseed_threshold", "splits", "split_offset",
+                     "max_condition", "spread_bonus", "spread_joints", "final_splits", "final_split_offset",
+                     "final_split_shrink", "tasks")
 
     def __post_init__(self):
         self.validate()
@@ -293,8 +301,12 @@ class Recipe:
         if not callable(T) and (isinstance(T, bool) or not isinstance(T, (int, float, np.floating))
                                 or not np.isfinite(T) or T <= 0):
             raise ValueError(f"the temperature must be a positive number (or a schedule), got {T!r}")
-        if self.decay is not None and not (isinstance(self.decay, (int, float)) and 0 < self.decay <= 1):
-            raise ValueError(f"decay must be in (0, 1] or None, got {self.decay!r}")
+        step_schedule(self.decay)                           # None, a final multiplier, or a dict: checked there
+        if not (isinstance(self.temper, (int, float)) and 0 < self.temper <= 1):
+            raise ValueError(f"temper (the fit's temperature factor) must be in (0, 1], got {self.temper!r}")
+        if not (isinstance(self.spread_bonus, (int, float)) and np.isfinite(self.spread_bonus)
+                and self.spread_bonus >= 0):
+            raise ValueError(f"spread_bonus must be a non-negative number, got {self.spread_bonus!r}")
         if not (isinstance(self.weight_freeze, (int, float)) and 0 <= self.weight_freeze <= 1):
             raise ValueError(f"weight_freeze must be a fraction in [0, 1], got {self.weight_freeze!r}")
         if not isinstance(self.start, Start):
@@ -372,16 +384,26 @@ class Recipe:
         return self.override(components=K, **entry)
 
     # -------------------------------------------------------------------------------------- pieces
-    def hooks(self):
-        """The loop's hooks for this recipe."""
+    def joints(self, problem):
+        """The coordinates the spread bonus and the final splits act on: the robot's 1-DoF joints
+        (`spread_joints`, a problem with a robot) or all."""
+        robot = getattr(problem, "robot", None)
+        return robot.actuated if self.spread_joints and robot is not None else None
+
+    def hooks(self, problem=None):
+        """The loop's hooks for this recipe (`problem`: for the joints of the final splits)."""
         T = self.temperature
-        hooks = [TemperatureSchedule(T if callable(T) else constant(T)), WeightFreeze(self.weight_freeze)]
+        schedule = (lambda f: self.temper * T(f)) if callable(T) else constant(self.temper * T)
+        hooks = [TemperatureSchedule(schedule), WeightFreeze(self.weight_freeze)]
         if self.reseed_every:
             hooks.append(Reseed(self.reseed_every, self.reseed_threshold))
         if self.splits:
             hooks.append(Split(self.splits, self.split_offset))
         if self.max_condition is not None:
             hooks.append(FactorRepair(self.max_condition))
+        if self.final_splits:
+            hooks.append(FinalSplit(self.final_splits, self.joints(problem), self.final_split_offset,
+                                    self.final_split_shrink))
         return hooks
 
     def describe(self):
@@ -389,17 +411,21 @@ class Recipe:
         T = self.temperature
         return {"components": self.components, "family": self.family, **self.start.describe(),
                 **{k: _plain(v) for k, v in self.rule.settings().items()}, "steps": self.steps,
-                "evaluations": self.evaluations, "temperature": getattr(T, "description", T),
-                "decay": self.decay, "weight_freeze": self.weight_freeze, "reseed_every": self.reseed_every,
-                "splits": list(self.splits), "max_condition": self.max_condition, "tasks": self.tasks}
+                "evaluations": self.evaluations, "temperature": getattr(T, "description", T), "temper": self.temper,
+                "decay": _plain(self.decay), "weight_freeze": self.weight_freeze, "reseed_every": self.reseed_every,
+                "splits": list(self.splits), "max_condition": self.max_condition, "spread_bonus": self.spread_bonus,
+                "final_splits": self.final_splits, "tasks": self.tasks}
 
     def summary(self):
         """One line: K, family, start, rule, budget."""
         budget = " + ".join(x for x in (f"{self.steps} steps" if self.steps else "",
                                         f"{self.evaluations} evaluations" if self.evaluations else "") if x)
         T = self.temperature
+        extra = "".join(x for x in (f", fitted at {self.temper:g} T" if self.temper != 1 else "",
+                                    f", spread bonus {self.spread_bonus:g}" if self.spread_bonus else "",
+                                    f", {self.final_splits} final splits" if self.final_splits else "") if x)
         return (f"{self.family} K = {self.components}, {self.start.name} start, {self.rule.name} steps "
-                f"(S = {self.rule.samples:g}), {budget}, T = {getattr(T, 'description', T)}")
+                f"(S = {self.rule.samples:g}), {budget}, T = {getattr(T, 'description', T)}{extra}")
 
 
 def auto_recipe(problem):

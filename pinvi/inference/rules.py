@@ -342,7 +342,7 @@ class IBLR(UpdateRule):
         st = objective.statistics(model, counts, ctx.rng)
         means, chol = model.means.copy(), model.chol
         h = st["grad_log_p"] - st["grad_log_q"]
-        hbar = np.add.reduceat(h, st["starts"], axis=0) / counts[:, None]
+        hbar = np.add.reduceat(h, st["starts"], axis=0) / counts[:, None] + st.get("mean_bonus", 0.0)
         hess = stein_hessian(h, st["eta"], tri_inv(chol), counts)
         b = self.beta * ctx.lr_scale
         bm = None if self.beta_means is None else self.beta_means * ctx.lr_scale

@@ -110,8 +110,10 @@ def plan(problem, *, components=None, family=None, budget=None, temperature=None
 
 def _objective(problem, recipe):
     if getattr(problem.target, "task_dim", None) is not None and hasattr(problem, "sampler"):
+        if recipe.spread_bonus:
+            raise ValueError("the spread bonus is for unconditional mixtures")
         return ConditionalELBO(problem.target, problem.sampler, recipe.tasks or 8)
-    return ELBO(problem.target)
+    return ELBO(problem.target, spread_bonus=recipe.spread_bonus, spread_index=recipe.joints(problem))
 
 
 def _default_metrics(problem, model, seed, n=10000):
@@ -165,7 +167,7 @@ def solve(problem, *, components=None, family=None, budget=None, temperature=Non
                              f"({start_evaluations}); give a larger budget")
     seconds = None if recipe.seconds is None else max(recipe.seconds - start_seconds, 1e-3)
     loop_budget = Budget(steps=recipe.steps, evaluations=evaluations, seconds=seconds)
-    result = run(objective, model, recipe.rule, loop_budget, hooks=recipe.hooks(), decay=recipe.decay, seed=seed,
+    result = run(objective, model, recipe.rule, loop_budget, hooks=recipe.hooks(problem), decay=recipe.decay, seed=seed,
                  progress=progress, out=out, checkpoint=checkpoint, resume=resume, signature=signature,
                  start_evaluations=start_evaluations, start_seconds=start_seconds, label=label)
     result.settings.update(problem=name, seed=seed, recipe=recipe.describe(), note=recipe.note)

@@ -132,3 +132,15 @@ def test_obstacles_quick(tmp_path):
     assert float(obst["collision_free_mesh"]) > 0.95
     assert float(obst["collision_free_mesh"]) > float(free["collision_free_mesh"]) + 0.1
     assert float(obst["success_rate"]) > 0.8 and float(obst["check_agreement"]) > 0.9
+
+
+def test_front_door_study_runs_the_console_command_and_tabulates_its_figures(tmp_path):
+    import json
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("front_door", SCRIPTS / "front_door.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--quick", "--out", str(tmp_path)]) == 0
+    m = json.loads((tmp_path / "talos34-T0.3-s0" / "metrics.json").read_text())
+    table = (tmp_path / "table.md").read_text()
+    assert f"success_rate {m['success_rate']:.4g}" in table and "| line2d | 0 |" in table

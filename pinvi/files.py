@@ -18,12 +18,16 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FileFormatError", "FolderLockedError", "atomic_write", "atomic_write_text", "save_npz", "read_npz",
-           "FolderLock"]
+__all__ = ["FileFormatError", "CheckpointError", "FolderLockedError", "atomic_write", "atomic_write_text", "save_npz",
+           "read_npz", "write_checkpoint", "read_checkpoint_file", "FolderLock"]
 
 
 class FileFormatError(ValueError):
     """A file that cannot be read as what it should be (missing, empty, truncated, corrupt, incomplete)."""
+
+
+class CheckpointError(FileFormatError):
+    """A checkpoint that cannot be resumed: unreadable, of another format, or of another run."""
 
 
 class FolderLockedError(RuntimeError):
@@ -78,6 +82,44 @@ def read_npz(path, required=(), what="file"):
     if missing:
         raise FileFormatError(f"{what} {str(path)!r} lacks the field(s) {missing}")
     return data
+
+
+def write_checkpoint(path, format_name, signature, rng, progress, history, fields):
+    """Write a checkpoint atomically: its format name, the run's signature (JSON), the random state, the progress
+    counters (a float vector), the history (columns) and the caller's own `fields` (prefixed names)."""
+    out = {"format": np.array(format_name), "signature": np.array(json.dumps(signature, sort_keys=True)),
+           "rng_state": np.array(json.dumps(rng.bit_generator.state)), "progress": np.asarray(progress, float)}
+    out.update({f"history:{k}": np.asarray(v, float) for k, v in history.items()})
+    out.update(fields)
+    return save_npz(path, out)
+
+
+def read_checkpoint_file(path, format_name, signature=None):
+    """A checkpoint written by `write_checkpoint`, checked: (its fields, the stored signature, the history as lists,
+    the random state, the progress list). CheckpointError naming the file when it is unreadable, of another format,
+    or — if `signature` is given — of another run (the differing entries named)."""
+    where = f"checkpoint {str(path)!r}"
+    try:
+        data = read_npz(path, required=("format", "signature", "progress", "rng_state"), what="checkpoint")
+    except FileFormatError as exc:
+        raise CheckpointError(f"cannot resume: {exc}") from None
+    if str(data["format"]) != format_name:
+        raise CheckpointError(f"cannot resume: {where} has format {str(data['format'])!r}, this pinvi writes "
+                              f"{format_name!r}")
+    try:
+        stored = json.loads(str(data["signature"]))
+        rng_state = json.loads(str(data["rng_state"]))
+    except ValueError:
+        raise CheckpointError(f"cannot resume: {where} has an unreadable signature or random state") from None
+    if signature is not None:
+        mine = json.loads(json.dumps(signature, sort_keys=True))
+        diff = [k for k in sorted(set(stored) | set(mine)) if stored.get(k) != mine.get(k)]
+        if diff:
+            what = "; ".join(f"{k}: {stored.get(k)!r} in the checkpoint, {mine.get(k)!r} in this run" for k in diff)
+            raise CheckpointError(f"cannot resume: {where} belongs to another run ({what}); remove it, choose "
+                                  "another output folder, or rerun with the same settings")
+    history = {k[8:]: v.tolist() for k, v in data.items() if k.startswith("history:")}
+    return data, stored, history, rng_state, data["progress"].tolist()
 
 
 def _alive(pid):

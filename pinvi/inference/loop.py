@@ -27,7 +27,6 @@ repair); one history row is written. Around the steps, in this one place:
   (`signature`: problem, family, K, seed, budget, rule settings — a mismatch names the differing entries).
 """
 
-import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -37,7 +36,7 @@ import numpy as np
 
 from pinvi.distributions.io import model_from_state, model_state
 from pinvi.errors import NonFiniteError
-from pinvi.files import FileFormatError, atomic_write, read_npz, save_npz
+from pinvi.files import CheckpointError, atomic_write, read_checkpoint_file, write_checkpoint
 from pinvi.inference.hooks import step_schedule
 from pinvi.inference.rules import StepContext
 
@@ -46,10 +45,6 @@ __all__ = ["Budget", "Result", "run", "HISTORY_KEYS", "CheckpointError", "read_c
 HISTORY_KEYS = ("step", "neg_elbo", "entropy", "expected_log_p", "evaluations", "seconds", "temperature",
                 "lr_scale", "components", "changed")
 CHECKPOINT_FORMAT = "pinvi-checkpoint/2"
-
-
-class CheckpointError(FileFormatError):
-    """A checkpoint that cannot be resumed: unreadable, of another format, or of another run."""
 
 
 def _positive_int_or_none(name, v):
@@ -137,44 +132,22 @@ def _snapshot(model):
 
 def _write_checkpoint(path, signature, model, rule, hooks, rng, history, step, evaluations, seconds,
                       start_evaluations, start_seconds):
-    fields = {"format": np.array(CHECKPOINT_FORMAT), "signature": np.array(json.dumps(signature, sort_keys=True))}
-    fields.update({f"model/{k}": v for k, v in model_state(model).items()})
+    fields = {f"model/{k}": v for k, v in model_state(model).items()}
     fields.update({f"rule/{k}": v for k, v in rule.state_dict().items()})
     for i, h in enumerate(hooks):
         fields.update({f"hook{i}/{k}": v for k, v in h.state_dict().items()})
-    fields.update({f"history:{k}": np.asarray(v, float) for k, v in history.items()})
-    fields["rng_state"] = np.array(json.dumps(rng.bit_generator.state))
-    fields["progress"] = np.array([step, evaluations, seconds, start_evaluations, start_seconds], float)
-    save_npz(path, fields)
+    write_checkpoint(path, CHECKPOINT_FORMAT, signature, rng,
+                     [step, evaluations, seconds, start_evaluations, start_seconds], history, fields)
 
 
 def read_checkpoint(path, signature=None):
     """The checkpoint at `path` as a dict (model, rule, hooks, history, rng_state, progress, signature); checks
     its format and, if `signature` is given, that it belongs to the same run (CheckpointError otherwise)."""
-    try:
-        data = read_npz(path, required=("format", "signature", "progress", "rng_state"), what="checkpoint")
-    except FileFormatError as exc:
-        raise CheckpointError(f"cannot resume: {exc}") from None
-    if str(data["format"]) != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"cannot resume: checkpoint {str(path)!r} has format {str(data['format'])!r}, "
-                              f"this pinvi writes {CHECKPOINT_FORMAT!r}")
-    try:
-        stored = json.loads(str(data["signature"]))
-    except ValueError:
-        raise CheckpointError(f"cannot resume: checkpoint {str(path)!r} has an unreadable signature") from None
-    if signature is not None:
-        mine = json.loads(json.dumps(signature, sort_keys=True))
-        diff = [k for k in sorted(set(stored) | set(mine)) if stored.get(k) != mine.get(k)]
-        if diff:
-            what = "; ".join(f"{k}: {stored.get(k)!r} in the checkpoint, {mine.get(k)!r} in this run" for k in diff)
-            raise CheckpointError(f"cannot resume: checkpoint {str(path)!r} belongs to another run ({what}); "
-                                  "remove it, choose another output folder, or rerun with the same settings")
+    data, stored, history, rng_state, progress = read_checkpoint_file(path, CHECKPOINT_FORMAT, signature)
     where = f"checkpoint {str(path)!r}"
     model = model_from_state({k[6:]: v for k, v in data.items() if k.startswith("model/")}, where)
-    return {"model": model, "signature": stored,
-            "rule": {k[5:]: v for k, v in data.items() if k.startswith("rule/")},
-            "hooks": data, "history": {k[8:]: v.tolist() for k, v in data.items() if k.startswith("history:")},
-            "rng_state": json.loads(str(data["rng_state"])), "progress": data["progress"].tolist()}
+    return {"model": model, "signature": stored, "rule": {k[5:]: v for k, v in data.items() if k.startswith("rule/")},
+            "hooks": data, "history": history, "rng_state": rng_state, "progress": progress}
 
 
 def _restore(state, model, rule, hooks, rng, path):

@@ -115,3 +115,28 @@ class RelativePosition(Transformation):
             d = kin.position(a) - kin.position(b)
             J = np.swapaxes(kin.rotation(b), 1, 2) @ (J + skew(d) @ Jb[:, 3:])
         return J[:, self._rows]
+
+
+class FrameAxis(FrameRotation):
+    """One column of a frame's world rotation (its x, y or z axis in world coordinates): (N, 3)."""
+
+    dim = 3
+
+    def __init__(self, frame, axis=2):
+        super().__init__(frame)
+        if axis not in (0, 1, 2):
+            raise ValueError(f"axis must be 0, 1 or 2, got {axis!r}")
+        self.axis = axis
+        self._cols = [axis, 3 + axis, 6 + axis]
+        self.name = f"axis{axis}({frame})"
+
+    def value(self, kin):
+        return super().value(kin)[:, self._cols]
+
+    def jacobian_v(self, kin):
+        return super().jacobian_v(kin)[:, self._cols]
+
+    def vjp_v(self, kin, cotangent):
+        full = np.zeros((cotangent.shape[0], 9))
+        full[:, self._cols] = cotangent
+        return super().vjp_v(kin, full)

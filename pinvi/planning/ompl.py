@@ -1,0 +1,322 @@
+"""pinvi as OMPL's valid-state sampler, and OMPL's own constrained planning, on a planning problem.
+
+OMPL (PyPI `ompl`, an optional dependency: `pip install "pinvi[planning]"`) plans; pinvi provides the states:
+
+* space="projected" — OMPL's `ProjectedStateSpace` on the problem's equality constraint (`problem.constraint`:
+  c(x) = 0 with its analytic chart Jacobian; OMPL's Newton projection, tolerance 1e-3, delta 0.05, lambda 2), with a
+  motion validator that also checks the end state of a motion (OMPL's constrained motion check does not).
+  sampler="uniform" is OMPL's own constrained planning (its `ProjectedStateSampler`: a uniform state, projected);
+  sampler="pinvi" draws the roadmap's states from the mixture (valid draws, projected onto the manifold).
+* space="chart" — the problem's constraint set itself, as the benchmark defines validity: an unconstrained
+  `RealVectorStateSpace` on the chart box, every state checked by `problem.valid`, motions checked along the straight
+  line at the problem's resolution (`pinvi.planning.roadmap.interpolate`, the same points the path is re-checked
+  at). Uniform states almost never satisfy precise constraints, so only the mixture's samples make this space
+  plannable: sampler="pinvi".
+
+Only planners that draw their states through `SpaceInformation.allocValidStateSampler` use a custom sampler
+(OMPL 2.0.1's Python bindings expose `setValidStateSamplerAllocator` but no state-sampler allocator of a state
+space): PRM and PRM*; RRTConnect always samples uniformly (and projects on the projected space). A PRM keeps its
+roadmap between queries (`clearQuery`): `OMPLPlanner.grow` builds it once from the sampler, each `solve` then
+connects the query's start and goal.
+
+Counts per query: `projections` = calls of the constraint's projection (OMPL's Newton projection, for sampling,
+interpolation and motion checks alike), `checked` = states checked for validity. Every returned path is densified to
+the problem's resolution (geodesic interpolation on the projected space, then straight cuts) so that every state of
+it is a checked state; `PlanResult.info["valid"]` says whether all of them pass `problem.valid` (a re-check: OMPL's
+PRM on a projected space can return paths over edges checked in the other direction).
+"""
+
+import time
+
+import numpy as np
+
+from pinvi.planning.roadmap import PlanResult, densify, interpolate, path_length, shortcut
+
+__all__ = ["OMPLMissing", "require_ompl", "OMPLPlanner", "PLANNERS", "SPACES", "SAMPLERS"]
+
+PLANNERS = ("RRTConnect", "PRM", "PRMstar")
+SPACES = ("projected", "chart")
+SAMPLERS = ("uniform", "pinvi")
+
+
+class OMPLMissing(ImportError):
+    """OMPL is not installed (the message says how to install it)."""
+
+
+def require_ompl():
+    """(ompl.base, ompl.geometric, ompl.util), or OMPLMissing with the install line."""
+    try:
+        from ompl import base as ob, geometric as og, util as ou
+    except ImportError as exc:
+        raise OMPLMissing("pinvi's planning with OMPL needs the `ompl` package (PyPI ompl ≥ 2.0.1): "
+                          f"pip install 'pinvi[planning]' or pip install ompl ({exc})") from None
+    return ob, og, ou
+
+
+def _classes(ob):
+    """The OMPL subclasses (defined once OMPL is imported)."""
+
+    class Constraint(ob.Constraint):
+        def __init__(self, owner):
+            c = owner.problem.constraint
+            super().__init__(owner.problem.dim, c.dim, owner.tolerance)
+            self.owner, self.c = owner, c
+
+        def function(self, x, out):
+            self.owner.counts["functions"] += 1
+            out[:] = self.c.function(np.asarray(x))
+
+        def jacobian(self, x, out):
+            out[:, :] = self.c.jacobian(np.asarray(x))
+
+        def project(self, x):
+            self.owner.counts["projections"] += 1
+            return ob.Constraint.project(self, x)
+
+    class Sampler(ob.ValidStateSampler):
+        def __init__(self, si, owner):
+            super().__init__(si)
+            self.owner = owner
+            self.setName("pinvi")
+
+        def sample(self, state):
+            x = self.owner.draw()
+            if x is None:
+                return False
+            self.owner.write(state, x)
+            return True
+
+        def sampleNear(self, state, near, distance):
+            x = self.owner.draw(near=self.owner.read(near), distance=distance)
+            if x is None:
+                return False
+            self.owner.write(state, x)
+            return True
+
+    class Motion(ob.MotionValidator):
+        def __init__(self, si, owner, inner=None):
+            super().__init__(si)
+            self.owner, self.inner = owner, inner
+
+        def checkMotion(self, s1, s2):
+            o = self.owner
+            if self.inner is not None:                     # the geodesic (OMPL), then its end state
+                return bool(self.inner.checkMotion(s1, s2)) and o.valid_one(o.read(s2))
+            P = interpolate(o.read(s1), o.read(s2), o.problem.resolution)
+            o.counts["checked"] += len(P) - 1
+            ok, _ = o.problem.valid(P[1:])
+            return bool(np.all(ok))
+
+    return Constraint, Sampler, Motion
+
+
+class OMPLPlanner:
+    """An OMPL planner on a planning problem (see the module docstring).
+
+    planner: "RRTConnect", "PRM" or "PRMstar"; space: "projected" or "chart"; sampler: "uniform" or "pinvi" (needs
+    `model`, a fitted mixture on the problem's chart); seed seeds OMPL's RNG (once per process: OMPL's seed is global)
+    and the mixture's draws; batch: mixture draws per refill; tolerance, delta, lam: the projected space's settings;
+    step: RRTConnect's range (None: OMPL's default); neighbours: PRM's k.
+    """
+
+    def __init__(self, problem, planner="RRTConnect", space="projected", sampler="uniform", model=None, seed=0,
+                 batch=256, tolerance=1e-3, delta=0.05, lam=2.0, step=None, neighbours=10):
+        ob, og, ou = require_ompl()
+        for name, value, valid in (("planner", planner, PLANNERS), ("space", space, SPACES),
+                                   ("sampler", sampler, SAMPLERS)):
+            if value not in valid:
+                raise ValueError(f"{name} must be one of {', '.join(valid)}, got {value!r}")
+        if sampler == "pinvi" and model is None:
+            raise ValueError("sampler='pinvi' needs the fitted mixture (model=)")
+        if sampler == "uniform" and space == "chart":
+            raise ValueError("uniform states (almost) never satisfy the constraints: space='chart' needs sampler='pinvi'")
+        if sampler == "pinvi" and planner == "RRTConnect":
+            raise ValueError("RRTConnect samples through the state space's own sampler, which OMPL's Python bindings "
+                             "do not let pinvi replace: use planner='PRM' (or 'PRMstar') with sampler='pinvi'")
+        if space == "projected" and getattr(problem, "constraint", None) is None:
+            raise ValueError(f"problem {problem.name!r} has no equality constraint for a projected space")
+        ou.setLogLevel(ou.LOG_WARN)
+        _seed_ompl(ou, seed)
+        self.ob, self.og = ob, og
+        self.problem, self.planner_name, self.space_name, self.sampler_name = problem, planner, space, sampler
+        self.model, self.batch, self.tolerance = model, int(batch), float(tolerance)
+        self.rng = np.random.default_rng([int(seed), 7])
+        self.counts = {"projections": 0, "functions": 0, "checked": 0, "drawn": 0}
+        self.buffer = np.zeros((0, problem.dim))
+        Constraint, Sampler, Motion = _classes(ob)
+        D = problem.dim
+        ambient = ob.RealVectorStateSpace(D)
+        bounds = ob.RealVectorBounds(D)
+        for i in range(D):
+            bounds.setLow(i, float(problem.lower[i]))
+            bounds.setHigh(i, float(problem.upper[i]))
+        ambient.setBounds(bounds)
+        if space == "projected":
+            self.constraint = Constraint(self)
+            self.space = ob.ProjectedStateSpace(ambient, self.constraint)
+            self.space.setDelta(float(delta))
+            self.space.setLambda(float(lam))
+            self.si = ob.ConstrainedSpaceInformation(self.space)
+        else:
+            self.constraint = None
+            self.space = ambient
+            self.si = ob.SpaceInformation(ambient)
+        self.si.setStateValidityChecker(lambda s: self.valid_one(self.read(s)))
+        if space == "projected":
+            self.motion = Motion(self.si, self, ob.ConstrainedMotionValidator(self.si))
+        else:
+            self.motion = Motion(self.si, self)
+        self.si.setMotionValidator(self.motion)
+        self._samplers = []
+        if sampler == "pinvi":
+            self.si.setValidStateSamplerAllocator(self._allocate)
+        self.si.setup()
+        self.setup = og.SimpleSetup(self.si)
+        if planner == "RRTConnect":
+            self.planner = og.RRTConnect(self.si)
+            if step is not None:
+                self.planner.setRange(float(step))
+        else:
+            self.planner = og.PRM(self.si) if planner == "PRM" else og.PRMstar(self.si)
+            if planner == "PRM":
+                self.planner.setMaxNearestNeighbors(int(neighbours))
+        self.setup.setPlanner(self.planner)
+        self.grown = {"seconds": 0.0, "milestones": 0, "projections": 0, "checked": 0, "drawn": 0}
+
+    # ------------------------------------------------------------------------------------------ states
+    def _allocate(self, si):
+        s = _classes(self.ob)[1](si, self)
+        self._samplers.append(s)                       # keep the Python side alive
+        return s
+
+    def read(self, state):
+        return np.array([state[i] for i in range(self.problem.dim)])
+
+    def write(self, state, x):
+        if self.space_name == "projected":
+            state.copy([float(v) for v in x])
+        else:
+            for i, v in enumerate(x):
+                state[i] = float(v)
+
+    def valid_one(self, x):
+        self.counts["checked"] += 1
+        return bool(self.problem.valid(x[None])[0][0])
+
+    def _state(self, x):
+        s = self.space.allocState()
+        self.write(s, np.asarray(x, float))
+        return s
+
+    def draw(self, near=None, distance=None):
+        """A valid state from the mixture (projected onto the manifold on a projected space); near a state: one of
+        the buffered draws within `distance` if any, else a fresh one."""
+        for _ in range(20):
+            if len(self.buffer) == 0:
+                self._refill()
+            if len(self.buffer) == 0:
+                continue
+            if near is not None:
+                d = np.linalg.norm(self.buffer - near, axis=1)
+                close = np.flatnonzero(d <= distance)
+                i = int(close[0]) if len(close) else 0
+            else:
+                i = 0
+            x = self.buffer[i]
+            self.buffer = np.delete(self.buffer, i, axis=0)
+            return x
+        return None
+
+    def _refill(self):
+        X = self.model.sample(self.batch, self.rng)
+        self.counts["drawn"] += len(X)
+        if self.space_name == "projected":
+            out = []
+            for x in X:
+                v = np.ascontiguousarray(x, dtype=float)
+                if self.constraint.project(v):
+                    out.append(v)
+            X = np.array(out).reshape(-1, self.problem.dim)
+        if len(X):
+            ok, _ = self.problem.valid(X)
+            self.counts["checked"] += len(X)
+            X = X[ok]
+        self.buffer = X
+
+    # ------------------------------------------------------------------------------------------ planning
+    def grow(self, seconds=None, milestones=None):
+        """Grow a PRM's roadmap from the sampler before the queries, until `milestones` milestones or `seconds`
+        (one of them is needed). Returns (and adds to `self.grown`) the time, milestones and counts of the build."""
+        if self.planner_name == "RRTConnect":
+            raise ValueError("only a PRM has a roadmap to grow")
+        if seconds is None and milestones is None:
+            raise ValueError("grow needs seconds= or milestones=")
+        ob = self.ob
+        before = dict(self.counts)
+        t0 = time.perf_counter()
+        self.setup.setup()
+        limit = np.inf if seconds is None else float(seconds)
+        target = np.inf if milestones is None else int(milestones)
+        cond = ob.PlannerTerminationCondition(
+            lambda: time.perf_counter() - t0 > limit or self.planner.milestoneCount() >= target)
+        while not cond():
+            self.planner.growRoadmapPtc(cond)
+        out = {"seconds": time.perf_counter() - t0, "milestones": self.planner.milestoneCount(),
+               **{k: self.counts[k] - before[k] for k in ("projections", "checked", "drawn")}}
+        for k, v in out.items():
+            self.grown[k] = v if k == "milestones" else self.grown[k] + v
+        return out
+
+    def solve(self, start, goal, seconds=10.0, simplify=0.0, shorten=False):
+        """One query: a `PlanResult` with the densified path (None if OMPL found no exact solution in `seconds`),
+        its counts and `info` (status, valid, states of the raw solution). simplify: seconds of OMPL's path
+        simplifier; shorten: then pinvi's greedy shortcut over the dense path (`roadmap.shortcut`: straight edges in
+        the chart checked at the resolution, no projection), counted in the query's time and checks."""
+        start, goal = (np.asarray(v, float).reshape(-1) for v in (start, goal))
+        before = dict(self.counts)
+        t0 = time.perf_counter()
+        if self.planner_name == "RRTConnect":
+            self.setup.clear()
+        else:
+            self.planner.clearQuery()
+            self.setup.getProblemDefinition().clearSolutionPaths()
+        self.setup.setStartAndGoalStates(self._state(start), self._state(goal))
+        status = self.setup.solve(float(seconds))
+        exact = bool(self.setup.haveExactSolutionPath())
+        path, raw = None, 0
+        if exact:
+            if simplify > 0:
+                self.setup.simplifySolution(float(simplify))
+            sol = self.og.PathGeometric(self.setup.getSolutionPath())
+            raw = sol.getStateCount()
+            if self.space_name == "projected":
+                sol.interpolate()                              # the geodesic between consecutive states
+            path = densify(np.array([self.read(s) for s in sol.getStates()]), self.problem.resolution)
+            if shorten and np.all(self.problem.valid(path)[0]):
+                path, checked, _ = shortcut(self.problem, path)
+                self.counts["checked"] += checked
+        seconds_used = time.perf_counter() - t0
+        out = PlanResult(path=path, seconds=seconds_used,
+                         reason="" if exact else f"OMPL: {status.asString()} within {seconds:g} s",
+                         checked=self.counts["checked"] - before["checked"],
+                         projections=self.counts["projections"] - before["projections"])
+        out.info.update(status=status.asString(), raw_states=raw, drawn=self.counts["drawn"] - before["drawn"],
+                        functions=self.counts["functions"] - before["functions"])
+        if path is not None:
+            out.length = path_length(path)
+            ok, _ = self.problem.valid(path)
+            out.info["valid"] = bool(np.all(ok))
+            out.info["invalid_states"] = int((~ok).sum())
+            if not out.info["valid"]:
+                out.reason = f"the returned path has {int((~ok).sum())} invalid states"
+        return out
+
+
+_SEEDED = []
+
+
+def _seed_ompl(ou, seed):
+    """OMPL's global seed can be set once per process, before its first random number generator."""
+    if not _SEEDED:
+        ou.RNG.setSeed(int(seed) + 1)
+        _SEEDED.append(int(seed))

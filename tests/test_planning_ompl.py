@@ -1,0 +1,97 @@
+"""pinvi as OMPL's valid-state sampler and OMPL's own constrained planning on planning-panda (a few queries, short
+limits): every returned path re-checked by independent code; a missing `ompl` gives a clear message."""
+
+import sys
+from pathlib import Path
+
+import pytest
+from test_roadmap import Recheck, panda, panda_model  # noqa: F401  (the shared fixtures)
+
+from pinvi.planning import ompl as pompl
+from pinvi.problems.planning import planning_panda
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_missing_ompl_is_a_clear_message(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ompl", None)            # import ompl now raises ImportError
+    with pytest.raises(pompl.OMPLMissing, match="pip install 'pinvi\\[planning\\]'"):
+        pompl.require_ompl()
+    with pytest.raises(pompl.OMPLMissing):
+        pompl.OMPLPlanner(planning_panda())
+
+
+def test_script_without_ompl_says_so(monkeypatch, tmp_path, capsys):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import planning as script
+    monkeypatch.setitem(sys.modules, "ompl", None)
+    with pytest.raises(SystemExit) as exc:
+        script.main(["--quick", "--studies", "planning", "--methods", "ompl-rrtconnect", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "needs the `ompl` package" in capsys.readouterr().err
+
+
+ompl = pytest.importorskip("ompl", reason="the optional dependency ompl (pip install 'pinvi[planning]')")
+
+
+def test_bad_settings(panda, panda_model):
+    with pytest.raises(ValueError, match="needs the fitted mixture"):
+        pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi")
+    with pytest.raises(ValueError, match="RRTConnect samples"):
+        pompl.OMPLPlanner(panda, "RRTConnect", "projected", "pinvi", model=panda_model)
+    with pytest.raises(ValueError, match="planner must be one of"):
+        pompl.OMPLPlanner(panda, "RRT*")
+    with pytest.raises(ValueError, match="space='chart' needs sampler='pinvi'"):
+        pompl.OMPLPlanner(panda, "PRM", "chart", "uniform")
+
+
+def test_ompl_constrained_rrtconnect(panda):
+    planner = pompl.OMPLPlanner(panda, "RRTConnect", "projected", "uniform", seed=0)
+    q = panda.queries()[4]
+    r = planner.solve(q["start"], q["goal"], seconds=10)
+    assert r.solved and r.info["valid"], r.reason
+    assert r.projections > 100                              # OMPL projects every sample and geodesic step
+    Recheck(panda).path(r.path, q["start"], q["goal"])
+
+
+def test_pinvi_sampler_prm_on_the_constraint_set(panda, panda_model):
+    planner = pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, seed=0)
+    grown = planner.grow(milestones=150, seconds=60)
+    assert grown["milestones"] >= 150 and grown["drawn"] > 0 and grown["projections"] == 0
+    rc = Recheck(panda)
+    for q in panda.queries()[:3]:
+        r = planner.solve(q["start"], q["goal"], seconds=5)
+        assert r.solved and r.info["valid"], r.reason
+        assert r.projections == 0
+        rc.path(r.path, q["start"], q["goal"])
+
+
+def test_pinvi_sampler_prm_on_the_projected_space(panda, panda_model):
+    planner = pompl.OMPLPlanner(panda, "PRM", "projected", "pinvi", model=panda_model, seed=0)
+    grown = planner.grow(milestones=10, seconds=60)
+    assert grown["projections"] >= grown["milestones"] - 2          # each drawn state projected (starts excluded)
+    q = panda.queries()[5]
+    r = planner.solve(q["start"], q["goal"], seconds=10)
+    assert r.solved, r.reason
+    if r.info["valid"]:
+        Recheck(panda).path(r.path, q["start"], q["goal"])
+    else:                                        # the direction issue of benchmarks.md: reported, not hidden
+        assert "invalid states" in r.reason
+
+
+def test_script_quick(tmp_path):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import planning as script
+    assert script.main(["--quick", "--out", str(tmp_path)]) == 0
+    import csv
+    rows = list(csv.DictReader(open(tmp_path / "planning.csv")))
+    assert {r["method"] for r in rows} == {"ompl-rrtconnect", "pinvi-prm-chart", "pinvi-roadmap"}
+    for r in rows:
+        assert r["valid"] == "2/2", r                     # panda: every method plans both queries validly
+    pinvi_rows = [r for r in rows if r["method"].startswith("pinvi")]
+    assert all(float(r["median_projections"]) == 0 for r in pinvi_rows)
+    per_query = list(csv.DictReader(open(tmp_path / "planning-planning-panda.csv")))
+    assert len(per_query) == 6
+    graph = list(csv.DictReader(open(tmp_path / "graph.csv")))
+    assert graph[0]["problem"] == "line2d" and graph[0]["graph_components"] == "1"
+    assert (tmp_path / "graph.png").is_file() and (tmp_path / "planning-planning-panda.png").is_file()

@@ -1,0 +1,444 @@
+"""Learning expert parameters from demonstrations (the paper's §Learning objectives; benchmarks.md, "learning").
+
+    python scripts/learning.py                         # the full study: learn-planar and learn-talos
+    python scripts/learning.py --quick --out DIR       # CI size (both problems, small), about a minute
+    python scripts/learning.py --problems learn-planar --seed 1
+
+learn-planar (three goals with unequal masses; goal positions, mixing weights and width unknown), from 50, 200 and
+1000 exact demonstrations: pinvi-learn (`pinvi.learning.learn`: warm-started VI updates of a mixture q and Adam
+steps on θ with E_p by self-normalised importance sampling with q) against CD-k and persistent CD
+(`pinvi.learning.contrastive_divergence`, HMC transitions started at the data), all from the same θ₀ (goals at an
+EM fit of the demonstrations' end-effector positions, uniform weights, width 0.15) with the same Adam schedule.
+Reported: goal-position errors (goals matched to the true ones), weight and width errors, mode masses (the share of
+p's mass within 0.25 of each learned goal, by importance sampling with a mixture fitted afresh to p̃(· | θ̂), 10⁵
+draws) and their errors against the true masses, and the held-out log-likelihood of 1000 further exact draws
+(log C by importance sampling with 10⁵ draws, standard error given).
+
+learn-talos (the left-gripper mean and width and the balance margin unknown), from 50 and 200 demonstrations of a
+long HMC run at the true values: the same three methods; every learned parameter against the truth in standard
+errors (the asymptotic ones of the MLE, √diag(I⁻¹/n) with I = Cov_p[score] at θ̂); the held-out log-likelihood
+of 1000 further draws against Gaussian mixtures fitted directly to the same demonstrations by EM
+(`pinvi.inference.starts.weighted_em`; K ∈ {1, 2, 3, 5} × covariance regularisations, the best on the held-out
+set itself, which favours the baseline).
+
+Fits (the q of every θ) use `pinvi.solve` with the problem's recipe. The demonstrations are cached in
+OUT/data/ (reused when the settings match). Outputs in --out (default results/learning): planar.csv/.md,
+talos.csv/.md, summary.md, learning.png (learned against true goals and mode masses), histories per run
+(history_<problem>_<method>_n<N>.csv), learned parameters (learned_<problem>_<method>_n<N>.npz, with the
+target's description), results.json. Progress lines on stderr.
+"""
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+from pinvi import solve  # noqa: E402
+from pinvi.distributions import GaussianMixture  # noqa: E402
+from pinvi.files import read_npz, save_npz  # noqa: E402
+from pinvi.inference.starts import weighted_em  # noqa: E402
+from pinvi.learning import (Parameters, contrastive_divergence, held_out_log_likelihood, learn,  # noqa: E402
+                            standard_errors)
+from pinvi.problems.benchmarks import end_effector  # noqa: E402
+from pinvi.problems.learning import (MODE_RADIUS, goal_masses, learn_planar, learn_talos, match_goals,  # noqa: E402
+                                     planar_demonstrations, talos_demonstrations)
+
+PROBLEMS = ("learn-planar", "learn-talos")
+METHODS = ("pinvi", "cd", "pcd")
+FULL = dict(
+    seed=0, planar_sizes=[50, 200, 1000], talos_sizes=[50, 200], held_out=1000, pool=1_000_000, n_is=100_000,
+    planar_q={}, talos_q={}, planar_truth_q=dict(components=256, evaluations=1_000_000),
+    planar_learn=dict(iterations=200, lr={"goal.means": 0.01, "goal.weights": 0.02, "goal.std": 0.02}, samples=2000,
+                      q_steps=2, refit_steps=30, refit_ess=0.05, refresh_every=60),
+    talos_learn=dict(iterations=150, lr={"gripper.mean": 0.005, "gripper.std": 0.03, "balance.std": 0.03},
+                     samples=2000, q_steps=3, refit_steps=50, refit_ess=0.02),
+    cd=dict(k=1, n_leapfrog=5, tune=200), hmc=dict(chains=32, n_leapfrog=16, warmup=500, pilot=1000, draws=4000),
+    gmm_components=[1, 2, 3, 5], gmm_reg=[1e-4, 1e-3, 1e-2, 3e-2, 1e-1])
+QUICK = dict(
+    seed=0, planar_sizes=[50], talos_sizes=[50], held_out=200, pool=10_000, n_is=5_000,
+    planar_q=dict(components=16, evaluations=25_000, starts=128, climb_steps=40),
+    planar_truth_q=dict(components=16, evaluations=25_000, starts=128, climb_steps=40),
+    talos_q=dict(components=8, steps=30),
+    planar_learn=dict(iterations=30, lr=0.05, samples=1000, q_steps=2, refit_steps=20, refit_ess=0.05,
+                      refresh_every=20),
+    talos_learn=dict(iterations=10, lr=0.05, samples=300, q_steps=1, refit_steps=5, refit_ess=0.01),
+    cd=dict(k=1, n_leapfrog=5, tune=60), hmc=dict(chains=8, n_leapfrog=8, warmup=40, pilot=20, draws=40, extend=0, thin=1),
+    gmm_components=[1, 2], gmm_reg=[1e-3, 1e-2])
+
+
+def parser():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="CI size: both problems, small settings")
+    ap.add_argument("--out", default=None, help="output folder (default results/learning)")
+    ap.add_argument("--seed", "--seeds", type=int, default=None, dest="seed", help="the study's seed (default 0)")
+    ap.add_argument("--problems", nargs="+", choices=PROBLEMS, default=list(PROBLEMS))
+    ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    ap.add_argument("--verbose", action="store_true", help="the fits' and learners' progress lines")
+    return ap
+
+
+def log(msg):
+    C.log(f"[learning] {msg}")
+
+
+# ------------------------------------------------------------------------------------------ the demonstrations
+def cached(path, settings, make):
+    """The arrays of `path` if it was made with the same settings, else make() -> dict of arrays, saved there."""
+    key = json.dumps(settings, sort_keys=True)
+    if path.is_file():
+        try:
+            data = read_npz(path, required=("settings",))
+            if str(data["settings"]) == key:
+                log(f"demonstrations from the cache {path}")
+                return data
+        except ValueError:
+            pass
+    data = make()
+    data["settings"] = np.array(key)
+    save_npz(path, data)
+    return read_npz(path)
+
+
+def fit(problem, seed, overrides, label, verbose):
+    res = solve(problem, seed=seed, progress=verbose, evaluate=False, **overrides)
+    log(f"{label}: q fitted in {res.seconds:.1f} s, {res.evaluations} evaluations, −ELBO "
+        f"{res.history['neg_elbo'][-1]:.3f}")
+    return res.model, res
+
+
+def planar_data(problem, cfg, out, verbose):
+    n_train = max(cfg["planar_sizes"])
+    settings = {"n_train": n_train, "held_out": cfg["held_out"], "pool": cfg["pool"], "seed": cfg["seed"],
+                "q": cfg["planar_truth_q"], "sampler": "rejection with a rising envelope"}
+
+    def make():
+        t = time.perf_counter()
+        q, _ = fit(problem, cfg["seed"], cfg["planar_truth_q"], "learn-planar truth", verbose)
+        X, labels, rep = planar_demonstrations(problem, n_train + cfg["held_out"], q, seed=cfg["seed"],
+                                               pool=cfg["pool"])
+        log(f"learn-planar: {len(X)} exact draws in {time.perf_counter() - t:.1f} s; masses "
+            f"{np.round(rep['masses'], 4)} ± {np.round(rep['masses_stderr'], 4)}, acceptance "
+            f"{np.round(rep['acceptance'], 4)}, envelope violations {rep['violations']}")
+        return {"X": X, "labels": labels, "masses": rep["masses"], "masses_stderr": rep["masses_stderr"],
+                "acceptance": rep["acceptance"], "violations": rep["violations"], "draws": np.array(rep["draws"]),
+                "envelope_rise": rep["envelope_rise"],
+                "pool_ess": np.array(rep["pool_ess"]), "outside": np.array(rep["outside"]),
+                "counts": rep["counts"], "seconds": np.array(time.perf_counter() - t)}
+    return cached(out / "data" / "learn-planar.npz", settings, make)
+
+
+def talos_data(problem, cfg, out, verbose):
+    n_train = max(cfg["talos_sizes"])
+    settings = {"n_train": n_train, "held_out": cfg["held_out"], "seed": cfg["seed"], "hmc": cfg["hmc"],
+                "q": cfg["talos_q"]}
+
+    def make():
+        t = time.perf_counter()
+        q, _ = fit(problem, cfg["seed"], cfg["talos_q"], "learn-talos truth", verbose)
+        X, rep = talos_demonstrations(problem, n_train + cfg["held_out"], q, seed=cfg["seed"], **cfg["hmc"])
+        log(f"learn-talos: {len(X)} HMC draws in {time.perf_counter() - t:.1f} s; R̂ {rep['max_rhat']:.4f}, "
+            f"min ESS {rep['min_ess']:.0f}, thinned by {rep['thin']}, {rep['evaluations']} evaluations")
+        return {"X": X, **{k: np.array(v) for k, v in rep.items()}, "seconds_total": np.array(time.perf_counter() - t)}
+    return cached(out / "data" / "learn-talos.npz", settings, make)
+
+
+def parse_args(argv):
+    args = parser().parse_args(argv)
+    cfg = dict(QUICK if args.quick else FULL)
+    if args.seed is not None:
+        cfg["seed"] = args.seed
+    out = Path(args.out or "results/learning")
+    return args, cfg, out
+
+
+# ------------------------------------------------------------------------------------------ the methods
+def run_method(method, problem, X, theta0, cfg, learn_cfg, seed, verbose, out, tag):
+    """Learn θ from X with one method from θ₀; returns the LearnResult (θ̂ left in the problem's target)."""
+    target = problem.target
+    params = Parameters(target, problem.info["parameters"])
+    params.set(theta0)
+    common = dict(iterations=learn_cfg["iterations"], lr=learn_cfg["lr"], seed=seed, progress=verbose,
+                  label=f"[{tag}]")
+    t = time.perf_counter()
+    if method == "pinvi":
+        q0, r0 = fit(problem, seed, cfg["q"], f"{tag} θ₀", verbose)
+        every = learn_cfg.get("refresh_every")
+
+        def refresh(t, it):
+            qf, rf = fit(problem, seed, cfg["q"], f"{tag} refresh at iteration {it}", verbose)
+            return qf, rf.evaluations
+        res = learn(target, X, params, q0, rule=problem.recipe.rule, samples=learn_cfg["samples"], q_steps=learn_cfg["q_steps"],
+                    refit_steps=learn_cfg["refit_steps"], refit_ess=learn_cfg["refit_ess"],
+                    refresh=refresh if every else None, refresh_every=every, **common)
+        res.evaluations += r0.evaluations
+    else:
+        res = contrastive_divergence(target, X, params, k=cfg["cd"]["k"], persistent=method == "pcd",
+                                     n_leapfrog=cfg["cd"]["n_leapfrog"], tune=cfg["cd"]["tune"], **common)
+    res.seconds = time.perf_counter() - t
+    h = res.history
+    log(f"{tag}: {res.iterations} iterations in {res.seconds:.1f} s, {res.evaluations} evaluations"
+        + (f", final ESS {h['ess'][-1]:.0f} of {learn_cfg['samples']}, refits {h['refits'][-1]:.0f}"
+           if method == "pinvi" else f", acceptance {np.nanmean(h['accept']):.2f}")
+        + (f" ({res.stopped})" if res.stopped else ""))
+    res.save_history(out / f"history_{tag}.csv")
+    res.save(out / f"learned_{tag}.npz", metadata={"seed": seed, "n_data": len(X)})
+    return res
+
+
+# ------------------------------------------------------------------------------------------ learn-planar
+def planar_study(cfg, methods, out, verbose):
+    problem = learn_planar()
+    target = problem.target
+    truth = problem.info["truth"]
+    data = planar_data(problem, cfg, out, verbose)
+    X_all = data["X"]
+    n_train = max(cfg["planar_sizes"])
+    X_train, X_test = X_all[:n_train], X_all[n_train:]
+    true_masses = np.asarray(data["masses"], float)
+    params = Parameters(target, problem.info["parameters"])
+    params.set(truth)
+    q_true, _ = fit(problem, cfg["seed"], cfg["planar_q"], "learn-planar truth", verbose)
+    rng = np.random.default_rng([cfg["seed"], 11])
+    ll_true = held_out_log_likelihood(target, X_test, q_true, n=cfg["n_is"], rng=rng)
+    rows = [{"problem": "learn-planar", "method": "truth", "n": "", "goal_err_max_cm": 0.0, "weight_err_max": 0.0,
+             "std": float(truth["goal.std"]), **{f"mass{j}": true_masses[j] for j in range(3)},
+             **{f"mass{j}_se": float(data["masses_stderr"][j]) for j in range(3)}, "mass_err_max": 0.0,
+             "heldout_ll": ll_true["mean"], "heldout_ll_se": ll_true["log_z_stderr"], "ess": ll_true["ess"]}]
+    figure = {"truth": (truth["goal.means"], true_masses), "runs": {}}
+    for n in cfg["planar_sizes"]:
+        X = X_train[:n]
+        theta0 = problem.info["initial"](problem, X)
+        counts = np.bincount(np.asarray(data["labels"][:n], int), minlength=3)
+        for method in methods:
+            tag = f"learn-planar_{method}_n{n}"
+            res = run_method(method, problem, X, theta0, {**cfg, "q": cfg["planar_q"]}, cfg["planar_learn"],
+                             cfg["seed"], verbose, out, tag)
+            th = res.values
+            perm = match_goals(th["goal.means"], truth["goal.means"])
+            g = th["goal.means"][perm]
+            w = th["goal.weights"][perm]
+            q_hat, _ = fit(problem, cfg["seed"], cfg["planar_q"], f"{tag} θ̂", verbose)
+            m = goal_masses(target, q_hat, g, n=cfg["n_is"], rng=np.random.default_rng([cfg["seed"], 12]))
+            ll = held_out_log_likelihood(target, X_test, q_hat, n=cfg["n_is"],
+                                         rng=np.random.default_rng([cfg["seed"], 13]))
+            err = np.linalg.norm(g - truth["goal.means"], axis=1)
+            se_goal = float(truth["goal.std"]) / np.sqrt(np.maximum(counts, 1))
+            row = {"problem": "learn-planar", "method": method if method == "pinvi" else
+                   (f"cd-{cfg['cd']['k']}" if method == "cd" else "pcd"), "n": n,
+                   **{f"goal{j}_err_cm": 100 * err[j] for j in range(3)},
+                   **{f"goal{j}_se_cm": 100 * se_goal[j] for j in range(3)},
+                   "goal_err_max_cm": 100 * float(err.max()),
+                   **{f"w{j}": w[j] for j in range(3)}, "weight_err_max": float(np.max(np.abs(w - truth["goal.weights"]))),
+                   "std": float(th["goal.std"]), "std_err": abs(float(th["goal.std"]) - float(truth["goal.std"])),
+                   **{f"mass{j}": m["masses"][j] for j in range(3)},
+                   **{f"mass{j}_se": m["stderr"][j] for j in range(3)},
+                   "mass_err_max": float(np.max(np.abs(m["masses"] - true_masses))),
+                   **{f"count{j}": int(counts[j]) for j in range(3)},
+                   "heldout_ll": ll["mean"], "heldout_ll_se": ll["log_z_stderr"], "ess": ll["ess"],
+                   "iterations": res.iterations, "evaluations": res.evaluations, "seconds": res.seconds,
+                   "status": res.status}
+            rows.append(row)
+            figure["runs"][(n, row["method"])] = (g, m["masses"])
+            log(f"{tag}: goal errors {np.round(100 * err, 2)} cm (SE {np.round(100 * se_goal, 2)}), weights "
+                f"{np.round(w, 3)}, std {float(th['goal.std']):.4f}, masses {np.round(m['masses'], 3)} (true "
+                f"{np.round(true_masses, 3)}), held-out log-lik {ll['mean']:.3f} ± {ll['log_z_stderr']:.3f} "
+                f"(truth {ll_true['mean']:.3f})")
+    params.set(truth)
+    return rows, figure, data, ll_true
+
+
+# ------------------------------------------------------------------------------------------ learn-talos
+def direct_mixture(X, X_test, components, regs, seed):
+    """Gaussian mixtures fitted by EM to X (K × regularisation grid); the best held-out average log-likelihood and
+    its settings (the choice made on the held-out set: favourable to this baseline)."""
+    best = None
+    scale = np.var(X, axis=0).mean()
+    for K in components:
+        if K > len(X) // 2:
+            continue
+        for reg in regs:
+            pi, mu, cov = weighted_em(X, np.ones(len(X)), K, seed=seed, reg=reg * scale)
+            gm = GaussianMixture(mu, chol=np.linalg.cholesky(cov), weights=pi)
+            lp = gm.log_prob(X_test)
+            v = float(np.mean(lp))
+            if best is None or v > best["heldout_ll"]:
+                best = {"heldout_ll": v, "heldout_ll_se": float(np.std(lp, ddof=1) / np.sqrt(len(lp))),
+                        "components": K, "reg": reg, "train_ll": float(np.mean(gm.log_prob(X)))}
+    return best
+
+
+def talos_study(cfg, methods, out, verbose):
+    problem = learn_talos()
+    target = problem.target
+    truth = problem.info["truth"]
+    data = talos_data(problem, cfg, out, verbose)
+    X_all = data["X"]
+    n_train = max(cfg["talos_sizes"])
+    X_train, X_test = X_all[:n_train], X_all[n_train:]
+    params = Parameters(target, problem.info["parameters"])
+    params.set(truth)
+    cols = params.columns()
+    true_flat = params.flat(truth)
+    q_true, _ = fit(problem, cfg["seed"], cfg["talos_q"], "learn-talos truth", verbose)
+    ll_true = held_out_log_likelihood(target, X_test, q_true, n=cfg["n_is"], rng=np.random.default_rng([cfg["seed"], 21]))
+    rows = [{"problem": "learn-talos", "method": "truth", "n": "", **dict(zip(cols, true_flat)),
+             "heldout_ll": ll_true["mean"], "heldout_ll_se": ll_true["log_z_stderr"], "ess": ll_true["ess"]}]
+    for n in cfg["talos_sizes"]:
+        X = X_train[:n]
+        theta0 = problem.info["initial"](problem, X)
+        gm = direct_mixture(X, X_test, cfg["gmm_components"], cfg["gmm_reg"], cfg["seed"])
+        rows.append({"problem": "learn-talos", "method": "direct mixture (EM)", "n": n, "heldout_ll": gm["heldout_ll"],
+                     "heldout_ll_se": 0.0, "note": f"K = {gm['components']}, reg {gm['reg']:g}·var, train "
+                                                   f"log-lik {gm['train_ll']:.2f} (best on the held-out set)"})
+        log(f"learn-talos n={n}: direct mixture held-out log-lik {gm['heldout_ll']:.2f} (K {gm['components']}, "
+            f"reg {gm['reg']:g})")
+        for method in methods:
+            tag = f"learn-talos_{method}_n{n}"
+            res = run_method(method, problem, X, theta0, {**cfg, "q": cfg["talos_q"]}, cfg["talos_learn"],
+                             cfg["seed"], verbose, out, tag)
+            est = params.flat(res.values)
+            q_hat, _ = fit(problem, cfg["seed"], cfg["talos_q"], f"{tag} θ̂", verbose)
+            se, ess_se = standard_errors(params, q_hat, n, n=cfg["n_is"] // 5,
+                                         rng=np.random.default_rng([cfg["seed"], 22]))
+            ll = held_out_log_likelihood(target, X_test, q_hat, n=cfg["n_is"],
+                                         rng=np.random.default_rng([cfg["seed"], 23]))
+            z = np.abs(est - true_flat) / se
+            row = {"problem": "learn-talos", "method": method if method == "pinvi" else
+                   (f"cd-{cfg['cd']['k']}" if method == "cd" else "pcd"), "n": n, **dict(zip(cols, est)),
+                   **{f"se {c}": s for c, s in zip(cols, se)}, **{f"z {c}": v for c, v in zip(cols, z)},
+                   "max_z": float(np.max(z)), "within_2se": bool(np.all(z <= 2)),
+                   "heldout_ll": ll["mean"], "heldout_ll_se": ll["log_z_stderr"], "ess": ll["ess"],
+                   "se_ess": ess_se, "iterations": res.iterations, "evaluations": res.evaluations,
+                   "seconds": res.seconds, "status": res.status}
+            rows.append(row)
+            log(f"{tag}: θ̂ {np.round(est, 4)} (truth {np.round(true_flat, 4)}), |θ̂ − θ|/SE {np.round(z, 2)}, "
+                f"held-out log-lik {ll['mean']:.2f} ± {ll['log_z_stderr']:.2f} (truth {ll_true['mean']:.2f}, direct "
+                f"mixture {gm['heldout_ll']:.2f})")
+    params.set(truth)
+    return rows, data, ll_true
+
+
+# ------------------------------------------------------------------------------------------ outputs
+def planar_figure(figure, data, path):
+    import matplotlib.pyplot as plt
+    runs = figure["runs"]
+    sizes = sorted({n for n, _ in runs})
+    methods = list(dict.fromkeys(m for _, m in runs))
+    goals, masses = figure["truth"]
+    colours = {"pinvi": "C0", "pcd": "C3"}
+    fig, axes = plt.subplots(2, len(sizes), figsize=(4.2 * len(sizes), 7.5), squeeze=False)
+    E = end_effector(data["X"])
+    for c, n in enumerate(sizes):
+        ax = axes[0, c]
+        ax.scatter(E[:n, 0], E[:n, 1], s=4, color="0.6", label=f"{n} demonstrations (end effector)")
+        ax.scatter(goals[:, 0], goals[:, 1], s=900 * masses, facecolors="none", edgecolors="k", linewidths=1.5,
+                   label="true goals (area ∝ mode mass)")
+        for m in methods:
+            if (n, m) in runs:
+                g, mm = runs[(n, m)]
+                ax.scatter(g[:, 0], g[:, 1], s=900 * np.asarray(mm), marker="x", color=colours.get(m, "C2"),
+                           label=f"{m} (area ∝ mass)")
+        ax.set_title(f"learn-planar, {n} demonstrations", fontsize=9)
+        ax.set_aspect("equal")
+        ax.legend(fontsize=6, loc="lower left")
+        ax = axes[1, c]
+        width = 0.8 / (len(methods) + 1)
+        x = np.arange(3)
+        ax.bar(x, masses, width, color="k", label="truth")
+        for i, m in enumerate(methods):
+            if (n, m) in runs:
+                ax.bar(x + (i + 1) * width, runs[(n, m)][1], width, color=colours.get(m, "C2"), label=m)
+        ax.set_xticks(x + 0.4 - width / 2)
+        ax.set_xticklabels(["goal (7, 0)", "goal a = 1.0", "goal a = −0.8"], fontsize=7)
+        ax.set_ylabel(f"mode mass (p within {MODE_RADIUS} of the goal)", fontsize=7)
+        ax.legend(fontsize=7)
+    C.save_figure(fig, path)
+
+
+PLANAR_COLUMNS = ("method", "n", "goal0_err_cm", "goal1_err_cm", "goal2_err_cm", "goal0_se_cm", "goal1_se_cm",
+                  "goal2_se_cm", "goal_err_max_cm", "w0", "w1", "w2", "weight_err_max", "std", "std_err", "mass0",
+                  "mass1", "mass2", "mass_err_max", "count0", "count1", "count2", "heldout_ll", "heldout_ll_se", "ess",
+                  "iterations", "evaluations", "seconds", "status")
+PLANAR_SHOWN = ("method", "n", "goal0_err_cm", "goal1_err_cm", "goal2_err_cm", "goal_err_max_cm", "w0", "w1", "w2",
+                "std", "mass0", "mass1", "mass2", "mass_err_max", "heldout_ll", "heldout_ll_se", "seconds")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args, cfg, out = parse_args(argv)
+    out = C.out_dir(out)
+    (out / "data").mkdir(exist_ok=True)
+    t0 = time.perf_counter()
+    results = {"command": C.command_line("learning.py", argv), "settings": {k: v for k, v in cfg.items()},
+               "machine": f"{platform.machine()}, Python {platform.python_version()}, NumPy {np.__version__}"}
+    summary = ["# Learning expert parameters from demonstrations", "", f"Command: `{results['command']}`", ""]
+    rows_all = []
+    if "learn-planar" in args.problems:
+        rows, figure, data, ll_true = planar_study(cfg, args.methods, out, args.verbose)
+        rows_all += rows
+        C.write_table(out, "planar", rows, PLANAR_COLUMNS, "learn-planar: goals, weights and width from exact demonstrations",
+                      notes=planar_notes(data, cfg))
+        planar_figure(figure, data, out / "learning.png")
+        summary += ["## learn-planar", "", C.markdown_table(rows, PLANAR_SHOWN), "", *[f"- {n}" for n in planar_notes(data, cfg)], ""]
+        results["planar"] = rows
+        results["planar_data"] = {k: np.asarray(v).tolist() for k, v in data.items() if k not in ("X", "labels", "settings")}
+    if "learn-talos" in args.problems:
+        rows, data, ll_true = talos_study(cfg, args.methods, out, args.verbose)
+        rows_all += rows
+        cols = ["method", "n"] + [k for k in rows[0] if k.startswith("θ:")]
+        cols += ["max_z", "within_2se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
+        allcols = list(dict.fromkeys(k for r in rows for k in r))
+        C.write_table(out, "talos", rows, allcols, "learn-talos: gripper target and balance margin from HMC demonstrations",
+                      notes=talos_notes(data))
+        summary += ["## learn-talos", "", C.markdown_table(rows, cols), "", *[f"- {n}" for n in talos_notes(data)], ""]
+        results["talos"] = rows
+        results["talos_data"] = {k: np.asarray(v).tolist() for k, v in data.items() if k not in ("X", "settings")}
+    for name, key in (("planar", "learn-planar"), ("talos", "learn-talos")):       # a problem not run now: its last tables
+        if key not in args.problems and (out / f"{name}.md").is_file():
+            summary += ["## " + key + " (from the last run)", "", *(out / f"{name}.md").read_text().splitlines()[2:], ""]
+    summary += [f"Total {time.perf_counter() - t0:.0f} s on {results['machine']}."]
+    (out / "summary.md").write_text("\n".join(summary) + "\n")
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=lambda o: np.asarray(o).tolist()))
+    log(f"done in {time.perf_counter() - t0:.0f} s; tables in {out}")
+    return rows_all
+
+
+def planar_notes(data, cfg):
+    m, se = np.asarray(data["masses"]), np.asarray(data["masses_stderr"])
+    return [f"Demonstrations: exact draws of p at the true θ: mode masses {np.round(m, 4).tolist()} "
+            f"(± {np.round(se, 4).tolist()}) from {cfg['pool']} importance draws of a mixture fitted to p̃ (ESS "
+            f"{float(data['pool_ess']):.0f}; mass beyond 0.25 of every goal {float(data['outside']):.1e}), draws per "
+            f"mode multinomial with these masses, within each mode rejection sampling from draws of the same mixture "
+            f"with the envelope max p̃/q of the mode over all draws seen (acceptance "
+            f"{np.round(np.asarray(data['acceptance']), 4).tolist()}, draws above the envelope "
+            f"{np.asarray(data['violations']).tolist()} of {int(data['draws'])}, each raising the envelope and "
+            f"thinning the draws accepted before; log envelope rise "
+            f"{np.round(np.asarray(data['envelope_rise']), 2).tolist()}).",
+            "Goal errors in cm after matching the learned goals to the true ones; goal SE = s/√n_j (n_j the "
+            "demonstrations of mode j): the error of the goal's mean from n_j draws of width s.",
+            "Mode masses: the share of p(· | θ̂) within 0.25 of each learned goal, by importance sampling with a "
+            f"mixture fitted afresh to p̃(· | θ̂) ({cfg['n_is']} draws); mass_err_max against the true masses.",
+            "Held-out log-likelihood: mean log p̃(x | θ̂) − log Ĉ(θ̂) over the held-out draws (SE: that of log Ĉ; "
+            "the held-out set is the same for every row)."]
+
+
+def talos_notes(data):
+    return [f"Demonstrations: HMC at the true θ in whitened coordinates, {int(data['chains'])} chains × "
+            f"{int(data['draws_per_chain'])} draws, R̂ {float(data['max_rhat']):.4f}, min ESS "
+            f"{float(data['min_ess']):.0f}, thinned by {int(data['thin'])}, {int(data['evaluations'])} evaluations.",
+            "SE: the asymptotic standard error of the MLE at θ̂, √diag(I⁻¹/n), I = Cov_p[∂ log p̃/∂θ] by importance "
+            "sampling with a mixture fitted to p̃(· | θ̂); z = |θ̂ − θ|/SE.",
+            "Direct mixture: Gaussian mixtures fitted by EM to the same demonstrations on the 34-D chart, the best of "
+            "K × regularisation on the held-out set itself."]
+
+
+if __name__ == "__main__":
+    main()

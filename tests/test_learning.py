@@ -1,0 +1,360 @@
+"""pinvi.learning (expert parameters from demonstrations), the Gaussian-mixture expert, the learning problems and
+scripts/learning.py.
+
+The exact reference is a 2-D problem (planar2: joint prior N(0, I), a two-goal mixture expert on the end effector)
+whose normaliser is a sum over a 301 × 301 grid of [−6, 6]² (the prior's mass outside is below 1e-7)."""
+
+import copy
+import importlib.util
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+
+from conftest import assert_close_rel, central_jacobian, robot
+
+from pinvi.distributions import GaussianMixture
+from pinvi.experts import Gaussian
+from pinvi.experts.mixture import GaussianMixtureExpert
+from pinvi.files import FileFormatError
+from pinvi.learning import (DirichletPrior, LogNormalPrior, NormalPrior, Parameters, check_data,
+                            contrastive_divergence, expected_scores, held_out_log_likelihood, learn, load_learned,
+                            log_normaliser, save_learned, standard_errors, theta_gradient)
+from pinvi.target import Target, Term
+from pinvi.transformations.frames import FramePosition
+from pinvi.transformations.joints import JointCoordinates
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "learning.py"
+TRUE = {"ee.means": np.array([[1.2, 0.9], [-0.6, 1.4]]), "ee.weights": np.array([0.7, 0.3]), "ee.std": np.array(0.25)}
+SPEC = {"ee.means": "real", "ee.weights": "simplex", "ee.std": "positive"}
+
+
+def small_target(values=TRUE):
+    r = robot("planar2")
+    terms = [Term(JointCoordinates(), Gaussian(np.zeros(2), std=1.0), name="prior"),
+             Term(FramePosition("ee", rows=[0, 1]),
+                  GaussianMixtureExpert(values["ee.means"], values["ee.weights"], values["ee.std"]), name="ee")]
+    return Target(r, terms, name="two-goals")
+
+
+GRID = np.linspace(-6.0, 6.0, 301)
+CELL = (GRID[1] - GRID[0]) ** 2
+POINTS = np.stack(np.meshgrid(GRID, GRID, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+def grid_log_z(target):
+    return float(logsumexp(target.log_prob(POINTS)) + np.log(CELL))
+
+
+def exact_draws(target, n, seed):
+    """n exact-on-the-grid draws: a grid cell ∝ p̃, then uniform within the cell."""
+    rng = np.random.default_rng(seed)
+    lp = target.log_prob(POINTS)
+    p = np.exp(lp - logsumexp(lp))
+    idx = rng.choice(len(POINTS), size=n, p=p)
+    h = GRID[1] - GRID[0]
+    return POINTS[idx] + rng.uniform(-h / 2, h / 2, size=(n, 2))
+
+
+@pytest.fixture(scope="module")
+def data():
+    return exact_draws(small_target(), 400, seed=3)
+
+
+# ------------------------------------------------------------------------------------------ the expert
+def test_mixture_expert_gradients_against_finite_differences():
+    rng = np.random.default_rng(0)
+    for std in (0.7, np.array([0.4, 0.9, 0.6])):
+        e = GaussianMixtureExpert(rng.normal(size=(3, 2)), [0.5, 0.3, 0.2], std)
+        U = rng.normal(size=(6, 2))
+        _, g = e.log_prob_and_grad(U)
+        for n in range(len(U)):
+            assert_close_rel(g[n], central_jacobian(lambda u: e.log_prob(u[None])[0], U[n]), 1e-6, 1e-9, "du")
+        pg = e.param_grad(U)
+        for key in ("means", "weights", "std"):
+            v = e.params[key]
+
+            def f(t):
+                e2 = copy.deepcopy(e)
+                e2._p = dict(e2._p)
+                e2._p[key] = t.reshape(v.shape)
+                return e2.log_prob(U)
+            assert_close_rel(pg[key].reshape(len(U), -1), central_jacobian(f, v.ravel()), 1e-6, 1e-9, key)
+
+
+def test_mixture_expert_is_normalised_and_checks_its_weights():
+    e = GaussianMixtureExpert([[0.0, 0.0], [1.0, 0.5]], [0.6, 0.4], 0.3)
+    g = np.linspace(-3, 4, 701)
+    P = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    assert np.exp(e.log_prob(P)).sum() * (g[1] - g[0]) ** 2 == pytest.approx(1.0, rel=1e-6)
+    with pytest.raises(ValueError, match="sum to 1"):
+        GaussianMixtureExpert([[0.0, 0.0], [1.0, 0.5]], [0.6, 0.5], 0.3)
+    with pytest.raises(ValueError, match="weights must be > 0"):
+        GaussianMixtureExpert([[0.0, 0.0], [1.0, 0.5]], [1.2, -0.2], 0.3)
+    with pytest.raises(ValueError, match="std"):
+        GaussianMixtureExpert([[0.0, 0.0], [1.0, 0.5]], [0.6, 0.4], np.ones(3))
+
+
+# ------------------------------------------------------------------------------------------ the θ-gradient
+def exact_log_likelihood(params, data_cache, grid_cache, phi):
+    """(1/N) Σ log p̃(x_n) − log Σ_grid p̃ · cell at θ(φ) (the caches evaluate only the learnable expert)."""
+    params.set(params.from_free(phi))
+    return float(np.mean(data_cache.log_prob()) - logsumexp(grid_cache.log_prob()) - np.log(CELL))
+
+
+def test_theta_gradient_matches_finite_differences_of_the_exact_log_likelihood(data):
+    target = small_target({"ee.means": np.array([[1.0, 1.0], [-0.4, 1.2]]), "ee.weights": np.array([0.55, 0.45]),
+                           "ee.std": np.array(0.35)})
+    params = Parameters(target, SPEC)
+    values = params.values()
+    lp, S = params.scores(POINTS)
+    E, ess = expected_scores(S, lp)                 # a uniform q on the grid: exact expectations
+    assert ess > 1000
+    g = theta_gradient(params, data, E)
+    g_phi = params.free_grad(values, g)
+    phi0 = params.free()
+    data_cache, grid_cache = params.cache(data), params.cache(POINTS)
+    for name in params.names:
+        def f(v, name=name):
+            phi = {k: a.copy() for k, a in phi0.items()}
+            phi[name] = v.reshape(phi0[name].shape)
+            return exact_log_likelihood(params, data_cache, grid_cache, phi)
+        num = central_jacobian(f, phi0[name].ravel(), eps=1e-5)
+        assert_close_rel(np.ravel(g_phi[name]), num, 1e-5, 1e-8, name)
+        params.set(values)
+    # and in θ itself for the unconstrained means (θ = φ)
+    assert_close_rel(g["ee.means"], g_phi["ee.means"], 1e-12, 0, "means")
+
+
+def test_theta_gradient_with_priors_is_the_map_gradient(data):
+    target = small_target()
+    params = Parameters(target, SPEC)
+    priors = {"ee.std": LogNormalPrior(0.3, 0.5), "ee.weights": DirichletPrior([2.0, 3.0]),
+              "ee.means": NormalPrior(np.zeros((2, 2)), 2.0)}
+    lp, S = params.scores(POINTS)
+    E, _ = expected_scores(S, lp)
+    g0 = theta_gradient(params, data, E)
+    g = theta_gradient(params, data, E, priors)
+    for name, prior in priors.items():
+        v = params.values()[name]
+        num = central_jacobian(lambda t: prior.log_prob_and_grad(t.reshape(v.shape))[0], v.ravel())
+        assert_close_rel(np.ravel(g[name] - g0[name]) * len(data), num, 1e-6, 1e-9, name)
+
+
+# ------------------------------------------------------------------------------------------ recovery
+def exact_mle(target, params, data, phi0):
+    """The maximum-likelihood θ on the grid (L-BFGS on the free coordinates with the exact gradient)."""
+    from scipy.optimize import minimize
+    data_cache, grid_cache = params.cache(data), params.cache(POINTS)
+    shapes = {n: np.shape(phi0[n]) for n in params.names}
+
+    def unpack(v):
+        out, i = {}, 0
+        for n in params.names:
+            k = int(np.prod(shapes[n]))
+            out[n] = v[i:i + k].reshape(shapes[n])
+            i += k
+        return out
+
+    def f(v):
+        phi = unpack(v)
+        value = exact_log_likelihood(params, data_cache, grid_cache, phi)
+        E, _ = expected_scores(grid_cache.scores(), grid_cache.log_prob())
+        g = params.free_grad(params.values(), theta_gradient(params, data_cache, E))
+        return -value, -np.concatenate([np.ravel(g[n]) for n in params.names])
+    v0 = np.concatenate([np.ravel(phi0[n]) for n in params.names])
+    res = minimize(f, v0, jac=True, method="L-BFGS-B")
+    theta = params.from_free(unpack(res.x))
+    params.set(theta)
+    return theta
+
+
+def fit_q(target, seed=0):
+    import pinvi
+    return pinvi.solve(target, bounds=(-4 * np.ones(2), 4 * np.ones(2)), components=8, family="gaussian", steps=100,
+                       start="em", n_points=4096, rule="iblr", seed=seed, progress=False, evaluate=False).model
+
+
+START = {"ee.means": np.array([[1.0, 1.1], [-0.3, 1.2]]), "ee.weights": np.array([0.5, 0.5]), "ee.std": np.array(0.5)}
+
+
+def test_learn_recovers_the_maximum_likelihood_theta(data, tmp_path):
+    target = small_target(START)
+    params = Parameters(target, SPEC)
+    mle = exact_mle(small_target(START), Parameters(small_target(START), SPEC), data, params.free())
+    q = fit_q(target)
+    out = io.StringIO()
+    res = learn(target, data, params, q, iterations=150, lr=0.05, samples=1000, q_steps=2, seed=0, out=out,
+                checkpoint=tmp_path / "ck.npz", checkpoint_every=50)
+    assert res.status == "completed" and res.iterations == 150
+    th = res.values
+    # the exact MLE is where the IS-driven ascent ends (to the IS noise), and near the truth (400 draws)
+    assert np.max(np.abs(th["ee.means"] - mle["ee.means"])) < 0.02
+    assert np.max(np.abs(th["ee.weights"] - mle["ee.weights"])) < 0.02
+    assert abs(float(th["ee.std"]) - float(mle["ee.std"])) < 0.01
+    assert np.max(np.abs(mle["ee.means"] - TRUE["ee.means"])) < 0.1
+    assert abs(float(mle["ee.std"]) - 0.25) < 0.03
+    # the history: one row per iteration, the objective rises from θ₀, ESS reported
+    h = res.history
+    assert len(h["iteration"]) == 150 and h["iteration"][-1] == 150
+    assert np.mean(h["objective"][-10:]) > h["objective"][0] + 0.1
+    assert np.all(np.array(h["ess"]) > 0) and np.all(np.array(h["ess"]) <= 1000)
+    assert "θ:ee.std" in h and "θ:ee.means[1][0]" in h
+    # the objective estimate agrees with the exact log-likelihood at the end
+    exact = float(np.mean(target.log_prob(data)) - grid_log_z(target))
+    assert np.mean(h["objective"][-5:]) == pytest.approx(exact, abs=0.02)
+    assert "iteration" in out.getvalue()
+
+
+def test_resume_continues_bit_identically_and_refuses_another_run(data, tmp_path):
+    q = fit_q(small_target(START))
+    kw = dict(iterations=12, lr=0.05, samples=300, q_steps=1, seed=4, progress=False)
+    full = learn(small_target(START), data[:100], SPEC, q, **kw)
+    ck = tmp_path / "ck.npz"
+    t = small_target(START)
+    part = learn(t, data[:100], SPEC, q, checkpoint=ck, checkpoint_every=5, seconds=1e-9, **kw)
+    assert part.status == "time budget" and part.iterations == 1
+    t2 = small_target(START)
+    rest = learn(t2, data[:100], SPEC, q, checkpoint=ck, resume=True, **kw)
+    assert rest.iterations == 12
+    for k in full.values:
+        np.testing.assert_array_equal(rest.values[k], full.values[k])
+    np.testing.assert_array_equal(rest.history["objective"], full.history["objective"])
+    with pytest.raises(FileFormatError, match="another run"):
+        learn(small_target(START), data[:100], SPEC, q, checkpoint=ck, resume=True, **{**kw, "seed": 5})
+
+
+def test_refresh_replaces_q_on_schedule(data):
+    q = fit_q(small_target(START))
+    calls = []
+
+    def refresh(target, it):
+        calls.append(it)
+        return fit_q(target, seed=it), 123
+    res = learn(small_target(START), data[:100], SPEC, q, iterations=7, samples=200, q_steps=0, refresh=refresh,
+                refresh_every=3, progress=False)
+    assert calls == [3, 6]
+    with pytest.raises(ValueError, match="refresh_every"):
+        learn(small_target(START), data[:100], SPEC, q, iterations=2, refresh=refresh, progress=False)
+    assert res.evaluations >= 100 + 7 * 200 + 2 * 123
+
+
+def test_learned_parameters_save_and_load_with_the_target_description(tmp_path):
+    t = small_target()
+    params = Parameters(t, SPEC)
+    path = tmp_path / "learned.npz"
+    save_learned(path, params, metadata={"method": "pinvi"})
+    other = small_target(START)
+    _, values, meta = load_learned(path, other)
+    assert meta["method"] == "pinvi"
+    for k, v in TRUE.items():
+        np.testing.assert_allclose(other.terms[1].expert.params[k.split(".")[1]], v)
+        np.testing.assert_allclose(values[k], v)
+    # a target of another shape (three goals) is refused, naming the term that differs
+    r = robot("planar2")
+    three = Target(r, [Term(JointCoordinates(), Gaussian(np.zeros(2), std=1.0), name="prior"),
+                       Term(FramePosition("ee", rows=[0, 1]),
+                            GaussianMixtureExpert(np.zeros((3, 2)), np.ones(3) / 3, 0.3), name="ee")])
+    with pytest.raises(FileFormatError, match="'ee'"):
+        load_learned(path, three)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(FileFormatError, match="bad.npz"):
+        load_learned(tmp_path / "bad.npz", t)
+
+
+def test_bad_input_gets_clear_errors(data):
+    t = small_target()
+    q = GaussianMixture(np.zeros((1, 2)), chol=np.eye(2)[None])
+    with pytest.raises(ValueError, match="data is empty"):
+        learn(t, np.zeros((0, 2)), SPEC, q)
+    with pytest.raises(ValueError, match=r"data must have shape \(N, 2\)"):
+        learn(t, np.zeros((5, 3)), SPEC, q)
+    bad = data[:10].copy()
+    bad[[2, 7], 1] = np.nan
+    with pytest.raises(ValueError, match=r"2 row\(s\) with NaN or infinite entries: rows \[2, 7\]"):
+        learn(t, bad, SPEC, q)
+    with pytest.raises(ValueError, match="NaN"):
+        contrastive_divergence(t, bad, SPEC)
+    with pytest.raises(KeyError, match="no parameter 'mean'.*'means', 'std', 'weights'"):
+        Parameters(t, ["ee.mean"])
+    with pytest.raises(KeyError, match="unknown term 'goal'.*'ee', 'prior'"):
+        Parameters(t, ["goal.std"])
+    with pytest.raises(ValueError, match="'term.key'"):
+        Parameters(t, ["std"])
+    with pytest.raises(ValueError, match="unknown constraint"):
+        Parameters(t, {"ee.std": "negative"})
+    with pytest.raises(KeyError, match="not learned"):
+        learn(t, data[:10], SPEC, q, priors={"prior.std": NormalPrior(1.0, 1.0)})
+    with pytest.raises(ValueError, match="q must be a Gaussian or banana mixture on the target's 2-D chart"):
+        learn(t, data[:10], SPEC, GaussianMixture(np.zeros((1, 3)), chol=np.eye(3)[None]))
+    with pytest.raises(ValueError, match="simplex"):
+        Parameters(t, SPEC).set({"ee.weights": np.array([0.9, 0.3])})
+    assert check_data("X", data[:3], 2).shape == (3, 2)
+
+
+def test_contrastive_divergence_runs_and_persistent_chains_move(data):
+    t = small_target(START)
+    cd = contrastive_divergence(t, data[:200], SPEC, k=1, iterations=30, lr=0.05, n_leapfrog=5, tune=60, seed=0,
+                                progress=False)
+    assert cd.method == "cd-1" and cd.iterations == 30 and cd.model is None
+    assert 0.3 < np.nanmean(cd.history["accept"]) <= 1.0
+    assert np.all(np.isnan(cd.history["objective"]))                # no normaliser without q
+    # CD moves the width towards the data's from θ₀ (0.5 → the truth 0.25)
+    assert float(cd.values["ee.std"]) < 0.45
+    t2 = small_target(START)
+    pcd = contrastive_divergence(t2, data[:200], SPEC, k=1, persistent=True, iterations=5, n_leapfrog=5, tune=60,
+                                 seed=0, progress=False)
+    assert pcd.method == "pcd" and pcd.evaluations > cd.evaluations / 30 * 5
+
+
+def test_normaliser_and_standard_errors_on_the_grid_problem(data):
+    t = small_target()
+    q = fit_q(t)
+    z = log_normaliser(t, q, n=20_000, rng=0)
+    assert z.log_z == pytest.approx(grid_log_z(t), abs=4 * z.stderr + 0.01)
+    ho = held_out_log_likelihood(t, data[:50], q, n=20_000, rng=1)
+    exact = float(np.mean(t.log_prob(data[:50])) - grid_log_z(t))
+    assert ho["mean"] == pytest.approx(exact, abs=4 * ho["log_z_stderr"] + 0.01)
+    params = Parameters(t, {"ee.std": "positive", "ee.means": "real"})
+    se, ess = standard_errors(params, q, n_data=400, n=20_000, rng=2)
+    # the width's SE from the grid's exact Fisher information
+    grid = params.cache(POINTS)
+    w = np.exp(grid.log_prob() - logsumexp(grid.log_prob()))
+    s = grid.scores()["ee.std"]
+    F = np.concatenate([s[:, None], grid.scores()["ee.means"].reshape(len(s), -1)], axis=1)
+    mu = w @ F
+    I = (F - mu).T @ ((F - mu) * w[:, None])
+    exact_se = np.sqrt(np.diag(np.linalg.inv(I)) / 400)
+    np.testing.assert_allclose(se, exact_se, rtol=0.1)
+
+
+# ------------------------------------------------------------------------------------------ the study script
+def _script():
+    spec = importlib.util.spec_from_file_location("learning_script", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_learning_script_quick_mode(tmp_path):
+    mod = _script()
+    rows = mod.main(["--quick", "--out", str(tmp_path)])
+    for name in ("planar.csv", "planar.md", "talos.csv", "talos.md", "summary.md", "results.json", "learning.png",
+                 "data/learn-planar.npz", "data/learn-talos.npz", "history_learn-planar_pinvi_n50.csv",
+                 "learned_learn-talos_pinvi_n50.npz"):
+        assert (tmp_path / name).is_file() and (tmp_path / name).stat().st_size > 0, name
+    planar = {r["method"]: r for r in rows if r["problem"] == "learn-planar"}
+    assert set(planar) == {"truth", "pinvi", "cd-1", "pcd"}
+    # CD and PCD cannot move the weights from θ₀ (uniform): their chains never leave the data's modes
+    for m in ("cd-1", "pcd"):
+        assert planar[m]["weight_err_max"] == pytest.approx(max(abs(1 / 3 - w) for w in (0.5, 0.3, 0.2)), abs=0.02)
+    # pinvi-learn moves the heavy goal's weight from θ₀ = 1/3 towards its 0.5 (seen 0.44 after the 30 quick
+    # iterations), where CD and PCD stay at 1/3
+    assert planar["pinvi"]["w0"] > 0.40 > max(planar["cd-1"]["w0"], planar["pcd"]["w0"])
+    talos = [r for r in rows if r["problem"] == "learn-talos"]
+    assert {r["method"] for r in talos} >= {"truth", "direct mixture (EM)", "pinvi"}
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["planar"][0]["method"] == "truth" and "talos_data" in data

@@ -4,6 +4,7 @@ p(y), evaluated on held-out task parameters never used in training, against per-
     python scripts/conditional.py                         # full: panda7c, talos34c, talos34f, K = 50
     python scripts/conditional.py --quick --out /tmp/cq   # CI smoke run (small K, few steps, 3 targets)
     python scripts/conditional.py --problems panda7c --steps 4000 --reference 50 --out results/conditional
+    python scripts/conditional.py --references-only --dask   # the 150 per-target references on Dask (all cores)
 
 Per problem, into OUT/PROBLEM/: model.npz (`ConditionalGaussianMixture.save`), history.csv, checkpoint.npz
 (--resume continues from it), heldout.csv (one row per held-out target), figure.png (samples for three
@@ -12,7 +13,10 @@ held-out targets); into OUT/: results.csv (one row per problem) and results.md (
 Metrics per held-out y (1000 samples of q(· | y) unless said): success rate (the benchmark's per-sample check),
 mean gripper position error, −ELBO at y (n fresh samples, ± standard error), spread (mean per-coordinate std of
 the successful samples, `pinvi.evaluation.metrics.spread`), the time to draw 1000 samples for that new y; and for the first
---reference targets the same for a Gaussian mixture with the same K fitted to that single target.
+--reference targets the same for a Gaussian mixture with the same K fitted to that single target. The reference
+fits are independent `pinvi.sweep` tasks (in process by default, `--dask` / `--scheduler ADDRESS` on Dask, each
+with its own seed: the same numbers in every mode), kept as they finish in OUT/PROBLEM/reference-sweep.jsonl and
+reference.csv, so that an interrupted run fits only the missing ones.
 """
 
 import argparse
@@ -30,6 +34,7 @@ from pinvi.distributions.conditional import ConditionalGaussianMixture
 from pinvi.evaluation import metrics
 from pinvi.inference.objectives import neg_elbo
 from pinvi.problems import make_problem
+from pinvi.sweep import add_arguments, cached, options, sweep
 
 # the training and the per-target references are the problems' recipes (`problem.recipe`, and
 # `problem.fixed(y).recipe`); the full study runs them as they are, the CI-sized quick run shortens them
@@ -64,6 +69,7 @@ def parser():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true", help="continue the conditional fits from their checkpoints")
     ap.add_argument("--quiet", action="store_true")
+    add_arguments(ap)
     return ap
 
 
@@ -103,6 +109,19 @@ def reference_fit(problem, y, K, steps, samples, seed):
     return r.model, r.seconds, r.evaluations
 
 
+def reference_task(task):
+    """One per-target reference fit as a sweep task (its own fit seed and evaluation stream): the row of metrics.
+    The problem is built once per process (`pinvi.sweep.cached`)."""
+    problem = cached(("problem", task["problem"]), lambda: make_problem(task["problem"]))
+    y = np.array(task["y"])
+    rng = np.random.default_rng(task["rng"])
+    q, secs, evals = reference_fit(problem, y, task["K"], task["ref_steps"], task["ref_samples"], task["seed"])
+    row = {"target": task["target"], **{f"y_{k}": float(v) for k, v in zip(problem.task_names, y)}}
+    row.update({f"ref_{k}": v for k, v in evaluate(problem, q, y, rng, task["elbo_samples"]).items()})
+    row.update(ref_seconds=secs, ref_evaluations=evals)
+    return row
+
+
 def references(problem, Yh, n_ref, K, settings, args, folder, log):
     """Reference rows (one dict per held-out target, the first n_ref of Yh) from OUT/PROBLEM/reference.csv when
     it holds them for the same targets and settings; otherwise fitted (and the file written)."""
@@ -126,24 +145,45 @@ def references(problem, Yh, n_ref, K, settings, args, folder, log):
     if len(rows) >= n_ref:
         print(f"   {n_ref} reference fits read from {path}", file=log, flush=True)
         return rows[:n_ref]
-    for i in range(len(rows), n_ref):
-        y = Yh[i]
-        rng = np.random.default_rng([args.seed, 11, i])             # per target: cached rows stay valid
-        q, secs, evals = reference_fit(problem, y, K, settings["ref_steps"], settings["ref_samples"],
-                                       args.seed + 1 + i)
-        row = {"target": i, **{f"y_{k}": float(v) for k, v in zip(problem.task_names, y)}}
-        row.update({f"ref_{k}": v for k, v in evaluate(problem, q, y, rng, meta["elbo_samples"]).items()})
-        row.update(ref_seconds=secs, ref_evaluations=evals)
-        rows.append(row)
+    tasks = [{"problem": problem.name, "target": i, "y": [float(v) for v in Yh[i]], "K": K,
+              "ref_steps": settings["ref_steps"], "ref_samples": settings["ref_samples"], "seed": args.seed + 1 + i,
+              "rng": [args.seed, 11, i], "elbo_samples": meta["elbo_samples"], "recipe": meta["recipe"]}
+             for i in range(len(rows), n_ref)]
+    found = {int(r["target"]): r for r in rows}
+
+    def write_prefix():
+        """reference.csv with the rows of targets 0, 1, ... done so far (a later run reads this prefix)."""
+        prefix = []
+        while len(prefix) in found:
+            prefix.append(found[len(prefix)])
+        if prefix:
+            with open(path, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(prefix[0]))
+                w.writeheader()
+                w.writerows(prefix)
+            meta_path.write_text(json.dumps(meta))
+
+    def record(task, row):
+        found[task["target"]] = row
         if not args.quiet:
-            print(f"   reference {i + 1:2d}/{n_ref}: success {row['ref_success']:.2f}  error "
-                  f"{1e3 * row['ref_gripper_error']:.1f} mm  −ELBO {row['ref_neg_elbo']:.2f}  {secs:.1f} s",
-                  file=log, flush=True)
-        with open(path, "w", newline="") as f:     # after every fit: an interrupted run keeps what it did
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        meta_path.write_text(json.dumps(meta))
+            print(f"   reference {task['target'] + 1:2d}/{n_ref}: success {row['ref_success']:.2f}  error "
+                  f"{1e3 * row['ref_gripper_error']:.1f} mm  −ELBO {row['ref_neg_elbo']:.2f}  "
+                  f"{row['ref_seconds']:.1f} s", file=log, flush=True)
+        write_prefix()                   # after every fit: an interrupted run keeps what it did
+        return row
+
+    if tasks:
+        done = sweep(reference_task, tasks, store=folder / "reference-sweep.jsonl", record=record,
+                     label=f"{problem.name} references", progress=not args.quiet, out=log, **options(args))
+        for task, error in done.failed:
+            print(f"   reference {task['target'] + 1} failed: {error}", file=log, flush=True)
+        if done.failed:
+            raise RuntimeError(f"{len(done.failed)} reference fits of {problem.name} failed (see above); the "
+                               "others are kept: rerun to fit only the missing ones")
+        for task, row in zip(tasks, done.records):       # also the rows an interrupted earlier run stored
+            found[task["target"]] = row
+        write_prefix()
+    rows = [found[i] for i in range(n_ref)]
     return rows
 
 

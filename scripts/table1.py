@@ -4,6 +4,9 @@
     python scripts/table1.py                       # the full study into results/table1
     python scripts/table1.py --quick --out tmp     # a CI-sized subset (K = 1, 5; one seed; few steps)
     python scripts/table1.py --components 20 --families banana --seeds 0 1 --steps 2000
+    python scripts/table1.py --dask                # the same table on a Dask LocalCluster (one worker per core)
+    python scripts/table1.py --scheduler tcp://HOST:8786   # ... on an existing Dask cluster
+    python scripts/table1.py --dask --resume       # after an interrupted run: only the fits not done yet
 
 Each fit: `pinvi.solve(make_problem("line2d"), components=K, family=f, seed=s)` — the problem's recipe (EM start
 on p̃ at 2¹⁶ Sobol points, whose evaluations are counted; plain Adam, S = 100, 500 steps), `--steps` / `--samples`
@@ -12,8 +15,11 @@ paper-style 2(1 − BC) on the 512 × 512 grid of cell midpoints of [−π, π]�
 from 10 000 fresh samples (`result.metrics`). Seconds are start + fit (not the metrics).
 
 Output folder: fits.csv (one row per fit), table.md (medians over seeds beside the paper's figures),
-figure.png (p̃ with iso-lines and q for banana and Gaussian mixtures at the same K), models/*.npz.
-Progress lines go to stderr. The same arguments give the same numbers (seeds fix all randomness).
+figure.png (p̃ with iso-lines and q for banana and Gaussian mixtures at the same K), models/*.npz, sweep.jsonl
+(each fit's row as it finished: `--resume` skips the fits it holds). The fits are independent tasks of
+`pinvi.sweep` (in process by default, `--dask` / `--scheduler` on Dask); each carries its own seed, so every
+mode gives the same numbers. Progress lines go to stderr. The same arguments give the same numbers (seeds fix all
+randomness).
 """
 
 import argparse
@@ -29,6 +35,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import numpy as np  # noqa: E402
+
+from pinvi.sweep import add_arguments, cached, options, sweep  # noqa: E402
 
 # the paper's Table I: K -> family -> (BC, OVL, D)
 PAPER = {
@@ -60,6 +68,9 @@ def parser():
     ap.add_argument("--figure-components", type=int, nargs="+", default=[5, 20],
                     help="K values shown in the figure (those that were fitted; default 5 20)")
     ap.add_argument("--verbose", action="store_true", help="also the fit loop's own progress lines")
+    ap.add_argument("--resume", action="store_true", help="keep the fits already in OUT/sweep.jsonl (an "
+                    "interrupted run of the same settings) and run only the others")
+    add_arguments(ap)
     return ap
 
 
@@ -73,13 +84,26 @@ def run_one(problem, family, K, seed, args):
 
     r = solve(problem, components=K, family=family, seed=seed, steps=args.steps, samples=args.samples,
               progress=args.verbose)
+    return _row(r, family, K, seed), r.model
+
+
+def fit_task(task, verbose=False):
+    """One sweep task (a dict of settings with its own seed): (row, mixture). The problem is built once per
+    process (`pinvi.sweep.cached`)."""
+    import types
+    from pinvi.problems import make_problem
+    problem = cached(("problem", "line2d"), lambda: make_problem("line2d"))
+    args = types.SimpleNamespace(steps=task["steps"], samples=task["samples"], verbose=verbose)
+    return run_one(problem, task["family"], task["components"], task["seed"], args)
+
+
+def _row(r, family, K, seed):
     m = r.metrics
-    row = {"family": family, "components": K, "seed": seed, "steps": r.steps,
+    return {"family": family, "components": K, "seed": seed, "steps": r.steps,
            "samples_per_component": r.settings["recipe"]["samples"], "evaluations": r.evaluations,
            "init_evaluations": r.start_evaluations, "seconds": r.seconds, "bc": m["bc"], "ovl": m["ovl"],
            "d_half": m["d_half"], "paper_d": m["paper_d"], "neg_elbo": m["neg_elbo"],
            "neg_elbo_stderr": m["neg_elbo_stderr"], "entropy": m["entropy"], "stopped": r.stopped or ""}
-    return row, r.model
 
 
 def summarise(rows):
@@ -188,38 +212,59 @@ def main(argv=None):
         return 2
     from pinvi.problems import make_problem
 
+    try:
+        where = options(args)
+    except ValueError as exc:
+        log(f"table1: error: {exc}")
+        return 2
+    from pinvi.distributions import load
+
     out = Path(args.out)
     (out / "models").mkdir(parents=True, exist_ok=True)
     command = " ".join(["python scripts/table1.py"] + list(sys.argv[1:] if argv is None else argv))
     problem = make_problem("line2d")
-    rows, models = [], {}
-    n_fits = len(args.families) * len(args.components) * len(args.seeds)
+    tasks = [{"family": family, "components": K, "seed": seed, "steps": args.steps, "samples": args.samples}
+             for K in args.components for family in args.families for seed in args.seeds]
+    n_fits = len(tasks)
     t_all = time.perf_counter()
     log(f"table1: {n_fits} fits (families {args.families}, K {args.components}, seeds {args.seeds}), "
         f"recipe {problem.recipe.summary()} (steps {args.steps or 'recipe'}, S {args.samples or 'recipe'}) -> {out}")
-    i = 0
+    store = out / "sweep.jsonl"
+    if not args.resume and store.exists():
+        store.unlink()
+
+    def model_path(task):
+        return out / "models" / f"{task['family']}_K{task['components']}_seed{task['seed']}.npz"
+
+    def record(task, result):
+        row, q = result
+        q.save(model_path(task), metadata={"problem": "line2d", "seed": task["seed"]})
+        K, family = task["components"], task["family"]
+        ref = PAPER.get(K, {}).get(family)
+        paper = f"  (paper {ref[0]:.3f} / {ref[1]:.3f})" if ref else ""
+        log(f"{family:8s} K = {K:2d} seed {task['seed']}: BC {row['bc']:.4f} OVL "
+            f"{row['ovl']:.4f}{paper}  -ELBO {row['neg_elbo']:.4f} ± {row['neg_elbo_stderr']:.4f}  "
+            f"{row['steps']} steps  {row['evaluations']} evals  {row['seconds']:.1f} s"
+            + (f"  [{row['stopped']}]" if row["stopped"] else ""))
+        return row
+
+    verbose = args.verbose
+    done = sweep(lambda task: fit_task(task, verbose), tasks, store=store, record=record, label="table1",
+                 cost=lambda t: t["components"] * (2 if t["family"] == "banana" else 1), **where)
+    for task, error in done.failed:
+        log(f"table1: the fit {task} failed; its row is missing from the table:\n{error}")
+    rows = [r for r in done.records if r is not None]
+    if not rows:
+        log("table1: error: no fit finished")
+        return 1
     csv_path = out / "fits.csv"
     with open(csv_path, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=COLUMNS)
         writer.writeheader()
-        for K in args.components:
-            for family in args.families:
-                for seed in args.seeds:
-                    i += 1
-                    row, q = run_one(problem, family, K, seed, args)
-                    rows.append(row)
-                    writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-                    fh.flush()
-                    q.save(out / "models" / f"{family}_K{K}_seed{seed}.npz",
-                           metadata={"problem": "line2d", "seed": seed})
-                    if seed == args.seeds[0]:
-                        models[(family, K)] = q
-                    ref = PAPER.get(K, {}).get(family)
-                    paper = f"  (paper {ref[0]:.3f} / {ref[1]:.3f})" if ref else ""
-                    log(f"[{i:3d}/{n_fits}] {family:8s} K = {K:2d} seed {seed}: BC {row['bc']:.4f} OVL "
-                        f"{row['ovl']:.4f}{paper}  -ELBO {row['neg_elbo']:.4f} ± {row['neg_elbo_stderr']:.4f}  "
-                        f"{row['steps']} steps  {row['evaluations']} evals  {row['seconds']:.1f} s"
-                        + (f"  [{row['stopped']}]" if row["stopped"] else ""))
+        for row in rows:
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    models = {(t["family"], t["components"]): load(model_path(t)) for t, r in zip(tasks, done.records)
+              if r is not None and t["seed"] == args.seeds[0]}
     (out / "table.md").write_text(markdown(rows, args, command))
     drew = figure(problem, models, args.figure_components or [max(args.components)], out / "figure.png",
                   args.seeds[0])
@@ -227,9 +272,10 @@ def main(argv=None):
         drew = figure(problem, models, [max(args.components)], out / "figure.png", args.seeds[0])
     cells = summarise(rows)
     judged = [c["beats"] for c in cells.values() if c["beats"] is not None]
-    log(f"table1: done in {time.perf_counter() - t_all:.1f} s; {sum(judged)} of {len(judged)} cells beat the "
-        f"paper; wrote {csv_path}, {out / 'table.md'}" + (f", {out / 'figure.png'}" if drew else ""))
-    return 0
+    log(f"table1: done in {time.perf_counter() - t_all:.1f} s ({done.ran} fits run, {done.reused} reused); "
+        f"{sum(judged)} of {len(judged)} cells beat the paper; wrote {csv_path}, {out / 'table.md'}"
+        + (f", {out / 'figure.png'}" if drew else ""))
+    return 1 if done.failed else 0
 
 
 if __name__ == "__main__":

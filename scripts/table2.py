@@ -5,6 +5,8 @@ evaluated by defensive importance sampling over the joint box (benchmarks.md, pa
     python scripts/table2.py                       # the full study into results/table2
     python scripts/table2.py --quick --out tmp     # CI size (K = 1, 10; seed 0; short fits; n = 2^14)
     python scripts/table2.py --components 10 --families banana --seeds 0 1 2
+    python scripts/table2.py --dask                # the same table on a Dask LocalCluster (one worker per core)
+    python scripts/table2.py --dask --resume       # after an interrupted run: only the fits not done yet
 
 Each fit: `pinvi.solve(make_problem("panda7"), components=K, family=f, seed=s)` — the panda7 recipe: projected
 seeding (2K Sobol starts in the joint box, 20 Levenberg–Marquardt steps onto the gripper target, Laplace /
@@ -19,7 +21,9 @@ once and reused (a lookup by the points' bytes: identical numbers).
 
 Outputs in --out: fits.csv (one row per fit), table.md (beside the paper's Table II), figure.png (the
 paper's fig:pandagmmvsgaussian: three samples solid and 200 transparent, K = 10 and a single Gaussian, two
-views, skeletons from Pinocchio joint placements), models/*.npz. Progress on stderr; same seeds → same
+views, skeletons from Pinocchio joint placements), models/*.npz, sweep.jsonl (each fit's row as it finished:
+`--resume` skips the fits it holds; the fits are `pinvi.sweep` tasks, in process by default, `--dask` /
+`--scheduler` on Dask, each with its own seed: the same numbers in every mode). Progress on stderr; same seeds → same
 numbers.
 """
 
@@ -32,6 +36,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from pinvi.sweep import add_arguments, cached, options, sweep
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -67,6 +73,9 @@ def parser():
     ap.add_argument("--is-seeds", type=int, nargs="+", help="defensive IS seeds (default 0 1 2 3)")
     ap.add_argument("--n-eval", type=int, help="fresh samples for −ELBO, success, spread (default 10000)")
     ap.add_argument("--verbose", action="store_true", help="also the fit loop's own progress lines")
+    ap.add_argument("--resume", action="store_true", help="keep the fits already in OUT/sweep.jsonl (an "
+                    "interrupted run of the same settings) and run only the others")
+    add_arguments(ap)
     return ap
 
 
@@ -118,6 +127,19 @@ def run_one(problem, log_target, family, K, seed, args):
            "stopped": result.stopped or ""}
     row.update({f"spread_{j}": float(s) for j, s in zip(JOINTS, sp)})
     return row, q
+
+
+def fit_task(task, verbose=False):
+    """One sweep task (a dict of settings with its own seed): (row, mixture). The problem and the IS cache are
+    built once per process (`pinvi.sweep.cached`); the cache gives identical numbers."""
+    import types
+    from pinvi.problems import make_problem
+    problem = cached(("problem", "panda7"), lambda: make_problem("panda7"))
+    log_target = cached(("log_target", "panda7", task["is_n"], tuple(task["is_seeds"])),
+                        lambda: CachedLogTarget(problem.target))
+    args = types.SimpleNamespace(verbose=verbose, **{k: task[k] for k in ("quick", "steps", "samples", "is_n",
+                                                                          "is_seeds", "n_eval")})
+    return run_one(problem, log_target, task["family"], task["components"], task["seed"], args)
 
 
 def summarise(rows):
@@ -254,40 +276,59 @@ def main(argv=None):
         return 2
     from pinvi.problems import make_problem
 
+    try:
+        where = options(args)
+    except ValueError as exc:
+        log(f"table2: error: {exc}")
+        return 2
+    from pinvi.distributions import load
+
     out = Path(args.out)
     (out / "models").mkdir(parents=True, exist_ok=True)
     command = "python scripts/table2.py " + " ".join(sys.argv[1:] if argv is None else argv)
     problem = make_problem("panda7")
-    log_target = CachedLogTarget(problem.target)
-    rows, models = [], {}
-    n_fits = len(args.families) * len(args.components) * len(args.seeds)
+    tasks = [{"family": family, "components": K, "seed": seed, "quick": args.quick, "steps": args.steps,
+              "samples": args.samples, "is_n": args.is_n, "is_seeds": list(args.is_seeds), "n_eval": args.n_eval}
+             for K in args.components for family in args.families for seed in args.seeds]
+    n_fits = len(tasks)
     t_all = time.perf_counter()
     log(f"table2: {n_fits} fits (families {args.families}, K {args.components}, seeds {args.seeds}); defensive "
         f"IS n = {args.is_n}, IS seeds {args.is_seeds} -> {out}")
-    i = 0
+    store = out / "sweep.jsonl"
+    if not args.resume and store.exists():
+        store.unlink()
+
+    def model_path(task):
+        return out / "models" / f"{task['family']}_K{task['components']}_seed{task['seed']}.npz"
+
+    def record(task, result):
+        row, q = result
+        q.save(model_path(task), metadata={"problem": "panda7", "seed": task["seed"]})
+        K, family = task["components"], task["family"]
+        ref = PAPER.get(K, {}).get(family)
+        paper = f" (paper {ref[0]:.3f})" if ref else ""
+        log(f"{family:8s} K = {K:3d} seed {task['seed']}: BC {row['bc']:.4f} ± {row['bc_std']:.4f}"
+            f"{paper}  2(1-BC) {row['paper_d']:.3f}  -ELBO {row['neg_elbo']:.3f}  success "
+            f"{row['success']:.3f}  joint7 sd {row['spread_joint7']:.2f}  {row['evaluations']} evals  "
+            f"fit {row['seconds']:.1f} s")
+        return row
+
+    verbose = args.verbose
+    done = sweep(lambda task: fit_task(task, verbose), tasks, store=store, record=record, label="table2",
+                 cost=lambda t: t["components"] * (2 if t["family"] == "banana" else 1), **where)
+    for task, error in done.failed:
+        log(f"table2: the fit {task} failed; its row is missing from the table:\n{error}")
+    rows = [r for r in done.records if r is not None]
+    if not rows:
+        log("table2: error: no fit finished")
+        return 1
     with open(out / "fits.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=COLUMNS)
         writer.writeheader()
-        for K in args.components:
-            for family in args.families:
-                for seed in args.seeds:
-                    i += 1
-                    t = time.perf_counter()
-                    row, q = run_one(problem, log_target, family, K, seed, args)
-                    rows.append(row)
-                    writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-                    fh.flush()
-                    q.save(out / "models" / f"{family}_K{K}_seed{seed}.npz",
-                           metadata={"problem": "panda7", "seed": seed})
-                    if seed == args.seeds[0]:
-                        models[(family, K)] = q
-                    ref = PAPER.get(K, {}).get(family)
-                    paper = f" (paper {ref[0]:.3f})" if ref else ""
-                    log(f"[{i:3d}/{n_fits}] {family:8s} K = {K:3d} seed {seed}: BC {row['bc']:.4f} ± "
-                        f"{row['bc_std']:.4f}"
-                        f"{paper}  2(1-BC) {row['paper_d']:.3f}  -ELBO {row['neg_elbo']:.3f}  success "
-                        f"{row['success']:.3f}  joint7 sd {row['spread_joint7']:.2f}  {row['evaluations']} evals  "
-                        f"fit {row['seconds']:.1f} s, total {time.perf_counter() - t:.1f} s")
+        for row in rows:
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    models = {(t["family"], t["components"]): load(model_path(t)) for t, r in zip(tasks, done.records)
+              if r is not None and t["seed"] == args.seeds[0]}
     box_std = (problem.upper - problem.lower) / np.sqrt(12.0)
     (out / "table.md").write_text(markdown(rows, args, command, box_std))
     shown = {}
@@ -301,10 +342,10 @@ def main(argv=None):
     drew = figure(problem, shown, out / "figure.png", seed=args.seeds[0])
     cells = summarise(rows)
     judged = [c["beats"] for c in cells.values() if c["beats"] is not None]
-    log(f"table2: done in {time.perf_counter() - t_all:.1f} s; {sum(judged)} of {len(judged)} cells beat the paper "
-        f"(IS cache reused {log_target.hits} log p̃ values); wrote {out / 'fits.csv'}, {out / 'table.md'}"
+    log(f"table2: done in {time.perf_counter() - t_all:.1f} s ({done.ran} fits run, {done.reused} reused); "
+        f"{sum(judged)} of {len(judged)} cells beat the paper; wrote {out / 'fits.csv'}, {out / 'table.md'}"
         + (f", {out / 'figure.png'}" if drew else ""))
-    return 0
+    return 1 if done.failed else 0
 
 
 if __name__ == "__main__":

@@ -3,7 +3,11 @@
 `CollisionDistance(robot, obstacles, ...)` is a transformation T(x) built on a set of geometry pairs:
 - obstacle pairs: every robot collision geometry (or those of the given `links`) with every obstacle;
 - self pairs (`self_collision=True`): all pairs of robot geometries, minus the pairs on the same parent
-  joint and the SRDF's `disable_collisions`.
+  joint, the SRDF's `disable_collisions`, and the robot's pair filter (`Robot.collision_filter`, set by
+  `Robot.from_urdf(self_collision=...)`, or given here): pairs on adjacent (parent/child) joints, pairs
+  already closer than `touching` at the reference posture q_ref (parts that overlap permanently, e.g. G1's
+  links at their joints: their coal distances are noise), and an explicit exclude list of link or geometry
+  names. `self_pair_filter` says which pairs each rule drops.
 
 Outputs (with d_k the signed distance of pair k: negative when the shapes penetrate):
 - `mode="min"`:   T(x) = min(min_k d_k(x), margin)      (dim 1)
@@ -49,6 +53,7 @@ import pinocchio as pin
 
 from pinvi.errors import NonFiniteError, check_finite
 from pinvi.robot.kinematics import Needs
+from pinvi.robot.robot import collision_filter
 from pinvi.transformations.base import Transformation
 
 # [n, vec(p nᵀ)] · (C J) = nᵀ J_lin + (p × n)ᵀ J_ang: rows 3 + 3 j + k of C hold ε_ijk on the angular rows
@@ -370,6 +375,82 @@ def robot_geometry(robot, capsules=True, cylinders="prism"):
     return per_robot[key]
 
 
+TOUCHING_TOLERANCE = 1e-6           # a pair within this of the `touching` distance counts as touching (coal's default)
+
+
+def self_pair_filter(robot, base, srdf=None, adjacent=False, touching=None, exclude=()):
+    """The robot's self-collision pairs of the prepared geometry `base` (`robot_geometry`) and what each filter
+    dropped: (pairs [(a, b)], {"same_joint", "srdf", "adjacent", "touching", "exclude": [(name_a, name_b)]}).
+
+    Pairs on the same parent joint are always dropped, then the SRDF's disabled pairs (`srdf`), then with
+    `adjacent` the pairs whose parent joints are parent and child in the kinematic tree, then with `touching`
+    (metres) the pairs whose signed distance at the robot's reference posture q_ref is at most it (+ 1e-6: parts
+    in exact contact), then the
+    `exclude` pairs (each a pair of link names or geometry names)."""
+    m = robot.model
+    objs = base.gmodel.geometryObjects
+    names = base.names
+    selfm = pin.GeometryModel()
+    for o in objs:
+        selfm.addGeometryObject(pin.GeometryObject(o))
+    selfm.addAllCollisionPairs()                       # skips pairs on the same parent joint
+    everything = [(i, j) for i in range(len(objs)) for j in range(i + 1, len(objs))]
+    dropped = {"same_joint": [], "srdf": [], "adjacent": [], "touching": [], "exclude": []}
+    pairs = [(cp.first, cp.second) for cp in selfm.collisionPairs]
+    kept = set(pairs)
+    dropped["same_joint"] = [(names[a], names[b]) for a, b in everything if (a, b) not in kept]
+    if srdf is not None:
+        if not Path(srdf).is_file():
+            raise FileNotFoundError(f"SRDF not found: {srdf}")
+        pin.removeCollisionPairs(m, selfm, str(srdf), False)
+        left = {(cp.first, cp.second) for cp in selfm.collisionPairs}
+        dropped["srdf"] = [(names[a], names[b]) for a, b in pairs if (a, b) not in left]
+        pairs = [p for p in pairs if p in left]
+    pairs = [(a, b) for a, b in pairs if objs[a].parentJoint != objs[b].parentJoint]
+    if adjacent:
+        parents = list(m.parents)
+
+        def adjacent_joints(a, b):
+            ja, jb = objs[a].parentJoint, objs[b].parentJoint
+            return parents[ja] == jb or parents[jb] == ja
+        dropped["adjacent"] = [(names[a], names[b]) for a, b in pairs if adjacent_joints(a, b)]
+        pairs = [(a, b) for a, b in pairs if not adjacent_joints(a, b)]
+    if touching is not None and pairs:
+        gm = pin.GeometryModel()
+        for o in objs:
+            gm.addGeometryObject(pin.GeometryObject(o))
+        for a, b in pairs:
+            gm.addCollisionPair(pin.CollisionPair(a, b))
+        gd, data = pin.GeometryData(gm), m.createData()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            for req in gd.distanceRequests:                 # the tolerances CollisionDistance evaluates with
+                req.gjk_tolerance, req.epa_tolerance = 1e-12, 1e-10
+                req.enable_cached_gjk_guess = False
+        pin.updateGeometryPlacements(m, data, gm, gd, robot.q_ref)
+        dist = [pin.computeDistance(gm, gd, k).min_distance for k in range(len(pairs))]
+        limit = touching + TOUCHING_TOLERANCE
+        dropped["touching"] = [(names[a], names[b]) for (a, b), d in zip(pairs, dist) if d <= limit]
+        pairs = [p for p, d in zip(pairs, dist) if not d <= limit]
+    if exclude:
+        links = base.links
+        valid = sorted(set(names) | set(links))
+        wanted = set()
+        for x, y in exclude:
+            for n in (x, y):
+                if n not in valid:
+                    raise KeyError(f"self-collision exclude: robot {robot.name!r} has no link or collision geometry "
+                                   f"{n!r}" + _close(n, valid))
+            wanted.add(frozenset((x, y)))
+
+        def excluded(a, b):
+            return any(frozenset(p) in wanted for p in ((names[a], names[b]), (links[a], links[b]),
+                                                         (names[a], links[b]), (links[a], names[b])))
+        dropped["exclude"] = [(names[a], names[b]) for a, b in pairs if excluded(a, b)]
+        pairs = [(a, b) for a, b in pairs if not excluded(a, b)]
+    return pairs, dropped
+
+
 def _close(name, valid):
     near = difflib.get_close_matches(str(name), valid, n=5)
     hint = f" (did you mean {', '.join(map(repr, near))}?)" if near else ""
@@ -385,8 +466,11 @@ class CollisionDistance(Transformation):
     robot: the pinvi Robot (its geometry is prepared here, once; evaluate only on this robot's model).
     obstacles: Obstacle objects (Sphere, Box, Capsule, Cylinder, Mesh) or dicts for `obstacle()`.
     links: robot links (frame names carrying collision geometry) paired with the obstacles; None: all.
-    self_collision: add the robot's self pairs (filtered by same parent joint and by `srdf`, default the
-        robot's SRDF; without an SRDF only the same-joint filter applies).
+    self_collision: add the robot's self pairs (filtered by same parent joint, by `srdf`, default the
+        robot's SRDF, and by the robot's pair filter `robot.collision_filter`; see `self_pair_filter`).
+    adjacent, touching, exclude: the pair filter instead of the robot's (None: the robot's): drop pairs on
+        parent/child joints; drop pairs closer than `touching` metres at q_ref; drop the listed pairs of link
+        or geometry names. `dropped_pairs` says what each rule dropped.
     margin: clip every distance at this value (> 0; default inf): T = min(d, margin).
     mode: "min" (dim 1) or "pairs" (dim P, see `pair_names`).
     capsules: replace each cylinder capped by two spheres of its radius (Panda's panda_collision.urdf) by
@@ -403,7 +487,7 @@ class CollisionDistance(Transformation):
 
     def __init__(self, robot, obstacles=(), *, links=None, self_collision=False, srdf=None,
                  margin=np.inf, mode="min", capsules=True, cylinders="prism", gjk_tolerance=1e-12,
-                 epa_tolerance=1e-10, name=None):
+                 epa_tolerance=1e-10, name=None, adjacent=None, touching=None, exclude=None):
         if mode not in ("min", "pairs"):
             raise ValueError(f"mode must be 'min' or 'pairs', got {mode!r}")
         try:
@@ -452,19 +536,15 @@ class CollisionDistance(Transformation):
                                                                               ob.geometry)))
         pairs = [(i, gid) for gid in self._obstacle_ids for i in robot_ids]
         self.n_obstacle_pairs = len(pairs)
+        self.dropped_pairs = {}
         if self.self_collision:
-            selfm = pin.GeometryModel()
-            for o in base.gmodel.geometryObjects:
-                selfm.addGeometryObject(pin.GeometryObject(o))
-            selfm.addAllCollisionPairs()                       # skips pairs on the same parent joint
-            srdf = srdf if srdf is not None else robot.srdf
-            if srdf is not None:
-                if not Path(srdf).is_file():
-                    raise FileNotFoundError(f"SRDF not found: {srdf}")
-                pin.removeCollisionPairs(robot.model, selfm, str(srdf), False)
-            objs = base.gmodel.geometryObjects
-            pairs += [(cp.first, cp.second) for cp in selfm.collisionPairs
-                      if objs[cp.first].parentJoint != objs[cp.second].parentJoint]
+            options = dict(getattr(robot, "collision_filter", None) or {})
+            options.update({k: v for k, v in (("adjacent", adjacent), ("touching", touching), ("exclude", exclude))
+                            if v is not None})
+            options = collision_filter(options)
+            own, self.dropped_pairs = self_pair_filter(robot, base, srdf if srdf is not None else robot.srdf,
+                                                       **options)
+            pairs += own
         if not pairs:
             raise ValueError("CollisionDistance has no geometry pairs")
         for a, b in pairs:
@@ -651,4 +731,4 @@ class CollisionDistance(Transformation):
 
 
 __all__ = ["CollisionDistance", "Obstacle", "Sphere", "Box", "Capsule", "Cylinder", "Mesh", "obstacle",
-           "convex_hull", "robot_geometry"]
+           "convex_hull", "robot_geometry", "self_pair_filter"]

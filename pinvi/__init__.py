@@ -5,12 +5,14 @@ of the configuration x; it is approximated by a mixture q(x) = Σ_k π_k q_k(x) 
 
     import pinvi
     result = pinvi.solve(pinvi.make_problem("talos34"), seed=0)
+    pinvi.show("pinvi-out/talos34/model.npz")          # the samples on the robot, in the browser
 
-`solve` and `make_problem` are imported on first use (so that `import pinvi` stays light).
+`solve`, `make_problem`, `load`, `solve_ik` and `show` are imported on first use (so that `import pinvi` stays
+light).
 """
 
 __version__ = "0.2.0"
-__all__ = ["solve", "make_problem", "load", "__version__"]
+__all__ = ["solve", "make_problem", "load", "solve_ik", "show", "__version__"]
 
 
 def __getattr__(name):
@@ -23,4 +25,10 @@ def __getattr__(name):
     if name == "load":
         from pinvi.distributions import load
         return load
+    if name == "solve_ik":
+        from pinvi.ik import solve_ik
+        return solve_ik
+    if name == "show":
+        from pinvi.viewer import show
+        return show
     raise AttributeError(f"module 'pinvi' has no attribute {name!r}")

@@ -2,6 +2,9 @@
 
     pinvi fit [PROBLEM] [options]     fit PROBLEM with its tested recipe (`pinvi.solve`); write the results
     pinvi problems                    the problems: dimension, what they are, their recipe
+    pinvi show MODEL                  the model's samples on the robot, in the browser (or --image PNG)
+    pinvi ik MODEL --y Y1 Y2 Y3       answer IK queries from a saved model (samples of q, polished by IK)
+    pinvi robots                      the built-in robots
     pinvi --version
 
 Each sub-command lives in `pinvi.commands` (a module with `add_parsers(sub, with_help)` and `run(args)`).

@@ -1,7 +1,14 @@
-import numpy as np
-import pytest
+import os
 
-from pinvi.robot import load_robot
+# one BLAS thread, as the `pinvi` command uses (pinvi.cli): the fits are many small batched products, which BLAS
+# threads only slow down on a small shared machine (set before NumPy is first imported)
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from pinvi.robot import load_robot  # noqa: E402
 
 
 def central_jacobian(f, x, eps=1e-6):

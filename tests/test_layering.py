@@ -1,5 +1,5 @@
 """Data flows one way: robot → transformations, experts → target → tasks, ik → distributions → inference →
-evaluation → problems → figures → cli. No module imports one further downstream, and no module imports an
+evaluation → learning → problems → planning, sweep, figures → viewer → commands → cli. No module imports one further downstream, and no module imports an
 underscored (private) name of another module."""
 
 import ast
@@ -16,10 +16,14 @@ RANK = {
     "distributions": 5,
     "inference": 6,
     "evaluation": 7,
+    "learning": 7.5,
     "problems": 8,
+    "planning": 9,
+    "sweep": 9,
     "figures": 9,
-    "commands": 10,
-    "cli": 11,
+    "viewer": 10,
+    "commands": 11,
+    "cli": 12,
 }
 # what may not import the robot layer at all: an expert is a density on a vector, a mixture a density on a chart
 ROBOT_FREE = {"experts", "distributions", "tasks"}

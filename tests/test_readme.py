@@ -11,7 +11,9 @@ def test_readme_python_examples_run(tmp_path, monkeypatch):
     assert len(blocks) >= 3
     monkeypatch.chdir(tmp_path)
     env = {}
-    for i, code in enumerate(blocks):
+    fast = [b for b in blocks if not b.startswith("# slow")]
+    assert len(fast) >= 3
+    for i, code in enumerate(fast):
         exec(compile(code, "README.md", "exec"), env)
         if i == 0:                                      # talos34 at T = 0.3 with its recipe
             assert env["result"].status == "completed" and env["result"].metrics["success_rate"] > 0.9
@@ -21,6 +23,20 @@ def test_readme_python_examples_run(tmp_path, monkeypatch):
     print("README conditional example: success", env["ok"].mean())
     assert env["ok"].mean() > 0.25                       # the seeded, briefly trained q(x | y) reaches new targets
     assert set(env["per_expert"]) >= {"gripper", "joint_limits"}
+
+
+def test_the_slow_readme_examples_compile_and_their_imports_resolve():
+    import ast
+    import importlib
+    slow = [b for b in re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S) if b.startswith("# slow")]
+    assert len(slow) >= 2
+    for code in slow:
+        tree = ast.parse(code)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                module = importlib.import_module(node.module)
+                for a in node.names:
+                    assert hasattr(module, a.name), f"{node.module}.{a.name} (README)"
 
 
 def test_the_readme_shows_solve_first_and_no_removed_name():

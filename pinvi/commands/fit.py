@@ -5,6 +5,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -12,12 +13,37 @@ from pinvi.commands.common import (UsageError, json_default, positive_float, pos
                                    writable_folder)
 
 
+# measured seconds of `pinvi fit PROBLEM` with its defaults (seed 0: start-up, start, fit, figures): the CPU time of
+# the whole command on this 2-core Xeon VM (2026-12-15; the machine was shared, load 6-8, so the wall-clock times
+# were 3-4x these; on an idle machine the wall-clock time is about the CPU time)
+MEASURED_SECONDS = {"line2d": 13, "planar4": 69, "panda7": 17, "talos34": 36, "bimanual5": 17, "ik_projection": 30,
+                    "hierarchy": 61, "obstacles": 28, "panda7c": 44, "talos34c": 130, "talos34f": 132}
+COSTS_NOTE = "CPU seconds of the whole command on a 2-core Xeon VM, about its wall-clock time on an idle machine"
+
+
+def cost(name):
+    """'about N s' (or 'about N min') of a problem's default run, '' if not measured."""
+    s = MEASURED_SECONDS.get(name)
+    if s is None:
+        return ""
+    return f"about {s:.0f} s" if s < 100 else f"about {s / 60:.0f} min"
+
+
 def _problem_lines():
     from pinvi.problems import PROBLEMS, describe, make_problem
+    from pinvi.problems.spec import builtin_spec_path, spec_problems
     lines = []
     for name in PROBLEMS:
         recipe = make_problem(name).recipe
-        lines.append(f"  {describe(name)}\n      recipe: {recipe.summary()}")
+        c = cost(name)
+        lines.append(f"  {describe(name)}\n      recipe: {recipe.summary()}" + (f"\n      cost: {c}" if c else ""))
+    specs = spec_problems()
+    if specs:
+        lines.append("  robot specs (a robot and its experts in one file; `pinvi fit NAME` or `pinvi fit FILE.json`):")
+        for name, text in specs.items():
+            c = cost(name)
+            lines.append(f"  {name} ({builtin_spec_path(name).name}): {text}\n      recipe: automatic (seeded start, "
+                         "whitened steps; the spec's `recipe` overrides it)" + (f"\n      cost: {c}" if c else ""))
     return "\n".join(lines)
 
 
@@ -31,14 +57,21 @@ def run(args):
 def add_parsers(sub, with_help=False):
     """The `fit` and `problems` sub-commands (`with_help`: list every problem's recipe in fit's --help)."""
     with_problems = with_help
-    epilog = ("Each problem's defaults are its tested recipe (the cost is its budget of target evaluations or "
-              "steps; a Talos evaluation costs about 0.1 ms):\n" + _problem_lines()) if with_problems else \
-        "`pinvi problems` lists the problems with their recipes."
-    f = sub.add_parser("fit", help="fit a problem with its tested recipe; write model, metrics, history, figure",
+    epilog = ("Each problem's defaults are its tested recipe; its cost is the measured time of `pinvi fit PROBLEM` "
+              f"with the defaults ({COSTS_NOTE}):\n" + _problem_lines()) if with_problems else \
+        "`pinvi problems` lists the problems with their recipes and costs."
+    epilog += ("\n\nOutput folder (default pinvi-out/PROBLEM): model.npz, metrics.json, history.csv, figure.png, "
+               "checkpoint.npz; `pinvi show OUT/model.npz` draws its samples in the browser.\nExit codes: 0 done (a "
+               "time budget ending the fit included), 2 bad arguments or files, 3 the fit stopped on a non-finite "
+               "number (results up to the last good step written), 130 interrupted (rerun with --resume).")
+    f = sub.add_parser("fit", help="fit a problem (or a robot spec file) with its recipe; write model, metrics, "
+                       "history, figure (line2d about 13 s, the conditional Talos problems about 2 min: see `pinvi problems`)",
                        description="Fit PROBLEM with its tested recipe (start, update rule, schedule, budget); every "
-                       "option overrides one setting of the recipe.", epilog=epilog,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    f.add_argument("problem", nargs="?", default="line2d", help="problem name (default: line2d)")
+                       "option overrides one setting of the recipe. PROBLEM may also be a robot spec file (a robot "
+                       "and its experts, e.g. robots/g1.json: see pinvi.problems.spec), fitted with an automatic "
+                       "recipe.", epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
+    f.add_argument("problem", nargs="?", default="line2d", help="problem name, built-in robot spec (g1, ur5) or a spec "
+                   "file (.json/.yaml) (default: line2d)")
     f.add_argument("--components", "-K", type=positive_int("--components"), help="mixture components")
     f.add_argument("--family", choices=["gaussian", "banana"], help="component family")
     f.add_argument("--steps", type=positive_int("--steps"), help="optimiser steps (replaces the recipe's budget)")
@@ -59,7 +92,10 @@ def add_parsers(sub, with_help=False):
     f.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz (it must belong to "
                    "the same problem, recipe and seed)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
-    sub.add_parser("problems", help="list the problems with their dimension, description and recipe")
+    sub.add_parser("problems", help="list the problems with their dimension, description, recipe and cost",
+                   description="List every problem `pinvi fit` knows: its dimension nv, what it is, its recipe (start, "
+                   "update rule, budget) and the measured cost of its default run, then the built-in robot specs "
+                   "(`pinvi robots` lists every robot).")
 
 
 def _overrides(args):
@@ -90,12 +126,16 @@ def _summary(report):
 def run_fit(args, out=None):
     from pinvi.files import FolderLock, FolderLockedError, FileFormatError, atomic_write_text
     from pinvi.inference.solver import plan, solve
-    from pinvi.problems import PROBLEMS, make_problem
+    from pinvi.problems.spec import is_spec_path, resolve_problem
 
     out = out or sys.stderr
-    if args.problem not in PROBLEMS:
-        raise UsageError(f"unknown problem {args.problem!r}; problems: {', '.join(PROBLEMS)}")
-    problem = make_problem(args.problem)
+    spec = is_spec_path(args.problem)
+    try:
+        problem = resolve_problem(args.problem)
+    except (KeyError, ValueError, FileNotFoundError) as exc:
+        raise UsageError(exc.args[0] if exc.args else str(exc)) from None
+    name = problem.name if spec else args.problem
+    problem_meta = str(Path(args.problem).resolve()) if spec else args.problem
     conditional = hasattr(problem, "sampler")
     if conditional and args.family is not None:
         raise UsageError("a conditional problem's components are Gaussian: it takes no --family")
@@ -104,7 +144,7 @@ def run_fit(args, out=None):
                       **_overrides(args))
     except (ValueError, KeyError) as exc:
         raise UsageError(str(exc)) from None
-    folder = writable_folder(args.out or os.path.join("pinvi-out", args.problem))
+    folder = writable_folder(args.out or os.path.join("pinvi-out", name))
     try:
         lock = FolderLock(folder).acquire()
     except FolderLockedError as exc:
@@ -117,12 +157,12 @@ def run_fit(args, out=None):
         except FileFormatError as exc:
             raise UsageError(str(exc)) from None
         model = result.model
-        report = {"problem": args.problem, "family": model.family, "components": model.n_components,
+        report = {"problem": problem_meta, "family": model.family, "components": model.n_components,
                   "seed": args.seed, "status": result.status, "stopped": result.stopped, "steps": result.steps,
                   "evaluations": result.evaluations, "start_evaluations": result.start_evaluations,
                   "fit_seconds": result.seconds, "seconds": time.perf_counter() - t0, "recipe": result.settings["recipe"]}
         report.update(result.metrics)
-        meta = {"problem": args.problem, "seed": args.seed, "q_ref": problem.robot.q_ref}
+        meta = {"problem": problem_meta, "seed": args.seed, "q_ref": problem.robot.q_ref}
         model.save(folder / "model.npz", metadata=meta)
         result.save_history(folder / "history.csv")
         atomic_write_text(folder / "metrics.json", json.dumps(report, indent=2, default=json_default) + "\n")
@@ -136,7 +176,7 @@ def run_fit(args, out=None):
                 written.append("figure.png")
             except (NonFiniteError, ValueError, np.linalg.LinAlgError) as exc:
                 print(f"pinvi fit: figure.png not written: {exc}", file=out)
-        print(f"pinvi fit {args.problem}: done in {report['seconds']:.1f} s ({result.evaluations} evaluations): "
+        print(f"pinvi fit {name}: done in {report['seconds']:.1f} s ({result.evaluations} evaluations): "
               f"{_summary(report)}; wrote {', '.join(written)} to {folder}", file=out, flush=True)
         if result.stopped:
             print(f"pinvi fit: {result.stopped}", file=out, flush=True)

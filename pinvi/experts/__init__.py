@@ -5,6 +5,7 @@ from pinvi.experts.base import Expert
 from pinvi.experts.bingham import MatrixBinghamVonMisesFisher, rotation_gaussian
 from pinvi.experts.gaussian import Gaussian
 from pinvi.experts.maximum import BestOf
+from pinvi.experts.mixture import GaussianMixtureExpert
 from pinvi.experts.inequality import (ConvexPolygon, HalfPlane, HalfPlanes, LowerBound, SoftBox, UpperBound,
                                       log_ndtr_and_ratio)
 from pinvi.experts.unigauss import UniGauss
@@ -22,5 +23,6 @@ __all__ = [
     "ConvexPolygon",
     "UniGauss",
     "BestOf",
+    "GaussianMixtureExpert",
     "log_ndtr_and_ratio",
 ]

@@ -6,7 +6,9 @@ recipe (`problem.recipe`, what `pinvi.solve` and `pinvi fit` use) and its figure
     PROBLEMS                          # name -> builder; `describe(name)` a one-line description
 
 Unconditional: line2d, planar4, panda7, talos34, bimanual5, ik_projection, hierarchy, obstacles
-(`pinvi.problems.benchmarks`); conditional: panda7c, talos34c, talos34f (`pinvi.problems.conditional`).
+(`pinvi.problems.benchmarks`); conditional: panda7c, talos34c, talos34f (`pinvi.problems.conditional`); planning:
+planning-panda, planning-talos (`pinvi.problems.planning`); learning: learn-planar, learn-talos
+(`pinvi.problems.learning`). Robot spec files give problems too (`pinvi.problems.spec`).
 """
 
 from pinvi.problems.base import (CDF_MARGIN, Problem, box_check, gaussian_check, radius, rotation_check,
@@ -14,8 +16,10 @@ from pinvi.problems.base import (CDF_MARGIN, Problem, box_check, gaussian_check,
 from pinvi.problems.benchmarks import (BENCHMARKS, HIERARCHY_GRIPPER, LEFT_SOLE, PLANAR4_GOALS, PLANAR4_PRIOR_STD,
                                        RIGHT_SOLE, SUPPORT, TALOS_GRIPPER, TALOS_START, talos34_terms, talos_box)
 from pinvi.problems.conditional import CONDITIONAL, ConditionalProblem
+from pinvi.problems.learning import LEARNING
+from pinvi.problems.planning import PLANNING, PlanningProblem
 
-PROBLEMS = {**BENCHMARKS, **CONDITIONAL}
+PROBLEMS = {**BENCHMARKS, **CONDITIONAL, **PLANNING, **LEARNING}
 
 # one line per problem for `pinvi problems` and `pinvi fit --help` (dimension nv and what it is)
 DESCRIPTIONS = {
@@ -30,9 +34,13 @@ DESCRIPTIONS = {
     "panda7c": (7, "q(x | y): Panda gripper target y in a box (conditional)"),
     "talos34c": (34, "q(x | y): Talos left-gripper target y in a box (conditional)"),
     "talos34f": (34, "q(x | y): Talos left-foot placement y = (dx, dy, dyaw) (conditional)"),
+    "planning-panda": (7, "Panda: gripper upright at z = 0.45 around a sphere (planning)"),
+    "planning-talos": (34, "Talos: feet fixed and balanced, left gripper under → above a plate (planning)"),
+    "learn-planar": (10, "planar4's arm, three goals: positions, masses, width to learn (learning)"),
+    "learn-talos": (34, "talos34 with the gripper target and the balance margin to learn (learning)"),
 }
 
-__all__ = ["PROBLEMS", "BENCHMARKS", "CONDITIONAL", "DESCRIPTIONS", "make_problem", "describe", "Problem", "ConditionalProblem", "CDF_MARGIN",
+__all__ = ["PROBLEMS", "BENCHMARKS", "CONDITIONAL", "PLANNING", "LEARNING", "PlanningProblem", "DESCRIPTIONS", "make_problem", "describe", "Problem", "ConditionalProblem", "CDF_MARGIN",
            "radius", "gaussian_check", "rotation_check", "box_check", "soft_box_term", "unmet_objectives",
            "talos34_terms", "talos_box", "TALOS_START", "LEFT_SOLE", "RIGHT_SOLE", "SUPPORT", "TALOS_GRIPPER",
            "HIERARCHY_GRIPPER", "PLANAR4_GOALS", "PLANAR4_PRIOR_STD"]

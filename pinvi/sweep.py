@@ -11,7 +11,9 @@
   `distributed.LocalCluster` with one single-threaded worker process per core (`workers=` to choose; processes,
   not threads: Pinocchio holds the GIL), and `scheduler="tcp://HOST:8786"` uses an existing cluster (started e.g.
   with `dask scheduler` and `dask worker tcp://HOST:8786 --nthreads 1` on each machine, every machine with
-  pinvi installed).
+  pinvi installed). The local workers start without Dask's `MALLOC_TRIM_THRESHOLD_=65536` (it makes glibc trim
+  on nearly every free and slows a fit 1.6-1.8x); for workers of your own, start them with a large value, e.g.
+  `MALLOC_TRIM_THRESHOLD_=1073741824 dask worker ...` (the environment wins over Dask's setting).
 * **Same results.** Each task carries its own settings and seed, and the function must be a pure function of
   them: a task gives the same result wherever and in whichever order it runs, so a Dask sweep gives the same
   table as the serial one. `cached(key, build)` keeps objects that are expensive to build (a problem, a target
@@ -172,9 +174,14 @@ def _client(scheduler, workers, out, timeout=20):
         except (OSError, TimeoutError) as exc:
             raise RuntimeError(f"cannot reach the Dask scheduler {scheduler}: {exc}") from None
         return client, None
+    import dask
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                           silence_logs=logging.ERROR)
+    # Dask's nannies start their workers with MALLOC_TRIM_THRESHOLD_=65536 (to hand freed memory back to the OS):
+    # glibc then trims on nearly every free of a batch array, and a fit spends a third of its time in the kernel
+    # (measured: each line2d fit 1.6-1.8x slower on a worker than in process). The workers keep glibc's default.
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 

@@ -50,6 +50,20 @@ def test_dask_gives_the_serial_results_bit_for_bit(serial_and_dask):
     assert serial.records[0] != serial.records[1]
 
 
+def worker_environment(task):
+    return os.environ.get(task["name"])
+
+
+def test_local_workers_start_without_dasks_malloc_trim_threshold(monkeypatch):
+    """Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536, which slows a batched fit 1.6-1.8x (benchmarks/
+    sweep_speedup.py); pinvi's LocalCluster leaves glibc's default, and keeps Dask's other settings."""
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    r = sweep(worker_environment, [{"name": "MALLOC_TRIM_THRESHOLD_"}, {"name": "OMP_NUM_THREADS"}], mode="dask",
+              workers=1, progress=False)
+    assert r.complete and r.records == [None, "1"]
+
+
 def test_a_failing_task_is_reported_with_its_settings_and_the_others_finish(capsys):
     tasks = [{"x": x} for x in range(6)]
     for mode in ("serial", "dask"):

@@ -23,8 +23,8 @@ inside the valid set — times a soft box on the gripper's workspace covering th
 mixture's samples are filtered by `valid`; nothing of the target decides validity.
 
 Queries come from the shared data files `planning_panda_queries.json`, `planning_talos_queries.json` (the fixed
-start and goal configurations; found beside the project as ../shared/data, or in the folder named by the
-environment variable PINVI_PLANNING_DATA).
+start and goal configurations, copied from the shared benchmark data and shipped with pinvi in
+`robots/planning/`; the environment variable PINVI_PLANNING_DATA names another folder to read them from).
 """
 
 import json
@@ -39,6 +39,7 @@ from pinvi.experts import ConvexPolygon, Gaussian, LowerBound, SoftBox, rotation
 from pinvi.inference.recipes import Recipe, SeededStart
 from pinvi.inference.rules import Adam, WhitenedAdam
 from pinvi.problems.base import Problem, gaussian_check, rotation_check
+from pinvi.robot.robot import robot_files
 from pinvi.problems.benchmarks import LEFT_SOLE, RIGHT_SOLE, TALOS_START
 from pinvi.robot import load_robot
 from pinvi.target import Target, Term
@@ -66,19 +67,19 @@ TALOS_WORKSPACE = (np.array([-0.05, 0.05, 0.62]), np.array([0.55, 0.75, 1.22])) 
 
 
 def query_file(name):
-    """The shared query file of a planning problem ('panda' or 'talos'): $PINVI_PLANNING_DATA/, else ../shared/data
-    beside the source tree. FileNotFoundError naming the places looked at."""
+    """The query file of a planning problem ('panda' or 'talos'): $PINVI_PLANNING_DATA/ when set, else the copy of
+    the shared benchmark data shipped with pinvi (`robots/planning/` in the source tree, `pinvi.robot_files`
+    installed). FileNotFoundError naming the places looked at."""
     fname = f"planning_{name}_queries.json"
     places = []
     if os.environ.get("PINVI_PLANNING_DATA"):
         places.append(Path(os.environ["PINVI_PLANNING_DATA"]))
-    root = Path(__file__).resolve().parents[2]
-    places += [root.parent / "shared" / "data", root / "shared" / "data"]
+    places.append(Path(str(robot_files().joinpath("planning"))))
     for p in places:
         if (p / fname).is_file():
             return p / fname
     raise FileNotFoundError(f"{fname} not found in {', '.join(map(str, places))} (set PINVI_PLANNING_DATA to the "
-                            "folder holding the shared planning data)")
+                            "folder holding the planning data, or reinstall pinvi)")
 
 
 # ------------------------------------------------------------------------------------------ transformations

@@ -13,12 +13,12 @@ from pinvi.commands.common import (UsageError, json_default, positive_float, pos
                                    writable_folder)
 
 
-# measured seconds of `pinvi fit PROBLEM` with its defaults (seed 0: start-up, start, fit, figures): the CPU time of
-# the whole command on this 2-core Xeon VM (2026-12-15; the machine was shared, load 6-8, so the wall-clock times
-# were 3-4x these; on an idle machine the wall-clock time is about the CPU time)
-MEASURED_SECONDS = {"line2d": 13, "planar4": 69, "panda7": 17, "talos34": 36, "bimanual5": 17, "ik_projection": 30,
-                    "hierarchy": 61, "obstacles": 28, "panda7c": 44, "talos34c": 130, "talos34f": 132}
-COSTS_NOTE = "CPU seconds of the whole command on a 2-core Xeon VM, about its wall-clock time on an idle machine"
+# measured wall-clock seconds of the whole `pinvi fit PROBLEM` command with its defaults (seed 0: start-up, start,
+# fit, figures, files) on this 2-core Xeon VM, otherwise idle (2026-12-16; `python scripts/front_door.py`, whose
+# results/front_door/table.csv holds them as wall_seconds)
+MEASURED_SECONDS = {"line2d": 12, "planar4": 55, "panda7": 14, "talos34": 46, "bimanual5": 12, "ik_projection": 25,
+                    "hierarchy": 50, "obstacles": 24, "panda7c": 31, "talos34c": 127, "talos34f": 117}
+COSTS_NOTE = "wall-clock seconds of the whole command on an idle 2-core Xeon VM"
 
 
 def cost(name):
@@ -65,7 +65,7 @@ def add_parsers(sub, with_help=False):
                "time budget ending the fit included), 2 bad arguments or files, 3 the fit stopped on a non-finite "
                "number (results up to the last good step written), 130 interrupted (rerun with --resume).")
     f = sub.add_parser("fit", help="fit a problem (or a robot spec file) with its recipe; write model, metrics, "
-                       "history, figure (line2d about 13 s, the conditional Talos problems about 2 min: see `pinvi problems`)",
+                       "history, figure (line2d about 12 s, the conditional Talos problems about 2 min: see `pinvi problems`)",
                        description="Fit PROBLEM with its tested recipe (start, update rule, schedule, budget); every "
                        "option overrides one setting of the recipe. PROBLEM may also be a robot spec file (a robot "
                        "and its experts, e.g. robots/g1.json: see pinvi.problems.spec), fitted with an automatic "

@@ -7,6 +7,7 @@ drawings: planar chains (2-D) and skeletons from Pinocchio joint placements (3-D
 """
 
 import csv
+import os
 import sys
 import time
 from pathlib import Path
@@ -84,6 +85,13 @@ def write_table(out, name, rows, columns, title, notes=(), headers=None, extra="
     if extra:
         md += ["", extra]
     (out / f"{name}.md").write_text("\n".join(md) + "\n")
+
+
+def load_note(start):
+    """A table note with the load average at the start of a study (`os.getloadavg()` then) and now."""
+    fmt3 = lambda v: ", ".join(f"{x:.2f}" for x in v)   # noqa: E731
+    return (f"Load average (1, 5, 15 min) at the start of the study: {fmt3(start)}; at its end: "
+            f"{fmt3(os.getloadavg())} ({os.cpu_count()} cores).")
 
 
 def command_line(script, argv):

@@ -17,6 +17,13 @@ Against a direct fit of A ∩ B (`pinvi.solve(talos34)`, its recipe, timed in th
     of the target prefers (`scale_components`: Stein's lemma, 2 × 64 samples per component), then its weights moved
     to the ELBO's optimum for these components (`reweight_components`: one mirror-descent step, 64 samples per
     component). (A short VI refinement from there, 60–100 whitened Adam steps, made it worse: not listed.)
+  - from there, 60 natural-gradient steps through `pinvi.solve` (`GivenStart`, the talos34 recipe's rule iBLR with
+    S = 20 but β = 0.3 and the weights free, its other settings as they are: 0.9 T, spread bonus, two final splits);
+  - the product fitted per component by expected Gauss–Newton (`LinearisedProduct.variational`: from the iterated
+    product, 5 damped natural-gradient rounds with the gripper's Gauss–Newton curvature averaged over 16 antithetic
+    samples of each component, weights from each component's ELBO), all K_A components; then its weights moved to
+    the ELBO's optimum against the whole target (`reweight_components`, 32 samples per component); and the same
+    pruned to its 50 heaviest components before the re-weighting.
 −ELBO (± standard error), success and spread from 10 000 fresh samples against the A ∩ B target (`Problem.evaluate`);
 seconds are the work done for this objective (q_A is precomputed once: its fit time is listed separately).
 
@@ -31,18 +38,21 @@ fitted with their recipes and saved there (panda7c about 1 min, talos34c / talos
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from _common import command_line, log, out_dir, write_table
+from _common import command_line, load_note, log, out_dir, write_table
 from pinvi import solve
 from pinvi.distributions.product import product
 from pinvi.evaluation import metrics
 from pinvi.experts import SoftBox
 from pinvi.ik import solve_ik
+from pinvi.inference.recipes import GivenStart
+from pinvi.inference.rules import IBLR
 from pinvi.inference.warmstart import (LinearisedProduct, drop_terms, fitted_model, reweight_components,
                                        scale_components)
 from pinvi.problems import TALOS_GRIPPER, TALOS_START, make_problem
@@ -110,6 +120,7 @@ def product_study(args, out):
     std = 0.02
     n_eval = 2000 if args.quick else 10000
     rows = []
+    load_start = os.getloadavg()
     log("[product] direct fit of A ∩ B (talos34, its recipe)")
     t0 = time.perf_counter()
     direct = solve(full, seed=args.seed, progress=False, evaluate=False, **({"steps": 20, "components": 8}
@@ -167,25 +178,50 @@ def product_study(args, out):
             f"; scales c_k: median {np.median(c):.2f}, 10–90 % {np.percentile(c, 10):.2f}–{np.percentile(c, 90):.2f}")
         t0 = time.perf_counter()
         qw = reweight_components(qs, full.target, n=64, rounds=1, rng=np.random.default_rng([args.seed, 6]))
-        add("  + weights re-estimated", qw, t_sc + time.perf_counter() - t0, ev_sc + 64 * qs.n_components, info)
+        t_w, ev_w = t_sc + time.perf_counter() - t0, ev_sc + 64 * qs.n_components
+        add("  + weights re-estimated", qw, t_w, ev_w, info)
+        t0 = time.perf_counter()
+        steps = 2_000 if args.quick else 60_000
+        refined = solve(full, start=GivenStart(model=qw, evaluations=ev_w), rule=IBLR(samples=20, beta=0.3),
+                        evaluations=ev_w + steps, weight_freeze=0.0, seed=args.seed, progress=False, evaluate=False)
+        add(f"  + iBLR, {steps // 1000} k evaluations (β 0.3, weights free)", refined.model,
+            t_w + time.perf_counter() - t0, refined.evaluations, info,
+            f"; {refined.model.n_components} components after the recipe's final splits")
+        for keep in (None, 50) if K > 50 else (None,):
+            t0 = time.perf_counter()
+            lp = LinearisedProduct(qa, full.target, "gripper", std)
+            qv, info_v = lp.variational(y, rounds=5, n=16, beta=0.7, iterations=3, max_components=keep,
+                                        rng=np.random.default_rng([args.seed, 8]), return_info=True)
+            t_v, ev_v = time.perf_counter() - t0, K + info_v.evaluations
+            if keep is None:
+                add("product, gripper fitted per component (expected Gauss–Newton ×5)", qv, t_v, ev_v, info_v,
+                    f"; log-normaliser bound {info_v.log_normaliser:.2f}")
+            t0 = time.perf_counter()
+            qvw = reweight_components(qv, full.target, n=32, rounds=1, rng=np.random.default_rng([args.seed, 9]))
+            add("  + weights re-estimated" if keep is None else "  pruned to 50, + weights re-estimated", qvw,
+                t_v + time.perf_counter() - t0, ev_v + 32 * qv.n_components, info_v)
     for r in rows:
         r["seconds_vs_direct"] = r["seconds"] / t_direct
+        r["evaluations_vs_direct"] = r["evaluations"] / rows[0]["evaluations"]
         r["gap_nats"] = r["neg_elbo"] - rows[0]["neg_elbo"]
     cols = ["method", "K_A", "components", "neg_elbo", "neg_elbo_stderr", "gap_nats", "success", "spread", "seconds",
-            "seconds_vs_direct", "evaluations", "mass_dropped", "note"]
+            "seconds_vs_direct", "evaluations", "evaluations_vs_direct", "mass_dropped", "note"]
     heads = ["method", "K_A", "K", "−ELBO", "±", "gap (nats)", "success", "spread", "seconds", "÷ direct",
-             "evaluations", "mass dropped", "note"]
+             "evaluations", "evaluations ÷ direct", "mass dropped", "note"]
     write_table(out, "product", rows, cols, "Product of mixtures: q_A (talos34 without its gripper) ∩ the left "
                 "gripper, against a direct fit of A ∩ B (talos34)",
                 notes=[f"Command: `{command_line('warm_start.py', sys.argv[1:])}`",
+                       load_note(load_start),
                        f"−ELBO against the A ∩ B target (talos34, T = 1) from {n_eval} fresh samples, seed {args.seed}.",
-                       "gap: −ELBO minus the direct fit's (acceptance: within 2 nats at ≤ 1/10 of its seconds)."],
+                       "gap: −ELBO minus the direct fit's (acceptance: within 2 nats at ≤ 1/10 of its seconds); "
+                       "seconds and evaluations are those of the work for this objective (q_A's fit not included)."],
                 headers=heads)
     return rows
 
 
 def polish_study(args, out):
     rows = []
+    load_start = os.getloadavg()
     n_y = 3 if args.quick else args.heldout
     n = 200 if args.quick else args.samples
     for name in args.problems.split(","):
@@ -229,6 +265,7 @@ def polish_study(args, out):
              "ms per y (sample + polish)", "mean steps"]
     write_table(out, "polish", rows, cols, "Polished conditional samples: q(x | y) then a few IK steps",
                 notes=[f"Command: `{command_line('warm_start.py', sys.argv[1:])}`",
+                       load_note(load_start),
                        "Held-out task parameters: `problem.sampler(n, default_rng([seed, 2024]))` (never drawn in "
                        "training); the same raw samples are polished with at most 1, 2, 3 steps (0: raw).",
                        "Spread: per-joint standard deviation over the 1-DoF joints, mean; ratio = after / all raw."],

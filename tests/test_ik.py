@@ -350,5 +350,8 @@ def test_warm_start_study_quick(tmp_path):
     for name in ("panda7c", "talos34c", "talos34f"):
         assert by[(name, "2")] >= 0.95 and by[(name, "2")] > by[(name, "0")]
     product = list(csv.DictReader(open(tmp_path / "out" / "product.csv")))
-    assert product[0]["method"] == "direct fit of A ∩ B" and len(product) == 6
+    methods = [r["method"] for r in product]
+    assert methods[0] == "direct fit of A ∩ B" and len(product) == 9
+    assert "product, gripper fitted per component (expected Gauss–Newton ×5)" in methods
+    assert all(np.isfinite(float(r["neg_elbo"])) and float(r["evaluations"]) > 0 for r in product)
     assert (tmp_path / "out" / "product.md").read_text().count("|") > 20

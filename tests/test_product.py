@@ -133,3 +133,114 @@ def test_product_bad_input():
         observe(qa, np.ones((1, 3)), [0.0], np.eye(1))
     with pytest.raises(ValueError, match="positive definite"):
         observe(qa, np.ones((1, 2)), [0.0], -np.eye(1))
+
+
+# ------------------------------------------------------------------ the product fitted variationally (expected GN)
+def _planar2_target(transformation, dim, name="objective"):
+    from pinvi.experts import Gaussian
+    from pinvi.robot import load_robot
+    from pinvi.target import Target, Term
+    r = load_robot("planar2")
+    return Target(r, [Term(transformation, Gaussian(np.zeros(dim), std=1.0), name=name)])
+
+
+def _by_mean(q):
+    order = np.lexsort(q.means.T[::-1])
+    return q.means[order], q.covariances[order], q.log_weights[order]
+
+
+def test_variational_product_with_a_linear_objective_is_the_closed_form_product():
+    """T(x) = x (the joint coordinates): the expected Gauss–Newton step is exact, one round with β = 1 is the
+    closed-form product (`observe`) and further rounds stay there; the weights and the bound are exact too."""
+    from pinvi.inference.warmstart import LinearisedProduct
+    from pinvi.transformations.joints import JointCoordinates
+    target = _planar2_target(JointCoordinates([0, 1]), 2)
+    rng = np.random.default_rng(6)
+    q = _mixture(rng, 3, spread=1.0, scale=0.4)
+    y, std = np.array([0.3, -0.2]), 0.3
+    lp = LinearisedProduct(q, target, "objective", std)
+    ref, rinfo = observe(q, np.eye(2), y, std ** 2 * np.eye(2), return_info=True)
+    m_ref, S_ref, lw_ref = _by_mean(ref)
+    for rounds in (1, 4):
+        qv, info = lp.variational(y, rounds=rounds, beta=1.0, iterations=0, n=2, rng=7, return_info=True)
+        m, S, _ = _by_mean(qv)
+        np.testing.assert_allclose(m, m_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(S, S_ref, rtol=1e-9, atol=1e-12)
+        assert info.candidates == 3 and info.kept == 3 and info.evaluations == 3 * (rounds * 2 + 2)
+    # the weights: −KL(q_a ‖ N_a) + E[ℓ] = log ∫ N_a N(y | x, σ²) at the exact product (E[ℓ] from samples)
+    qv, info = lp.variational(y, rounds=1, beta=1.0, iterations=0, n=40000, rng=8, return_info=True)
+    np.testing.assert_allclose(_by_mean(qv)[2], lw_ref, atol=0.02)
+    assert info.log_normaliser == pytest.approx(rinfo.log_normaliser, abs=0.02)
+    # damped steps reach the same fixed point
+    qd = lp.variational(y, rounds=60, beta=0.5, iterations=0, n=2, rng=9)
+    np.testing.assert_allclose(_by_mean(qd)[0], m_ref, atol=1e-9)
+    np.testing.assert_allclose(_by_mean(qd)[1], S_ref, atol=1e-9)
+
+
+def _tip_x(X):
+    """The planar arm's tip x = cos a + cos(a + b) and its gradient (independent of the library's kinematics)."""
+    a, b = X[..., 0], X[..., 1]
+    return np.cos(a) + np.cos(a + b), np.stack([-np.sin(a) - np.sin(a + b), -np.sin(a + b)], axis=-1)
+
+
+def test_variational_product_is_the_expected_gauss_newton_fixed_point():
+    """A curved objective (the arm's tip x, a curve in the joint plane): after enough rounds, each component
+    satisfies Λ = Σ_a⁻¹ + E_q[JᵀJ]/σ² and Σ_a⁻¹ (μ_a − m) + E_q[Jᵀ (y − T)]/σ² = 0, the expectations here by
+    Gauss–Hermite quadrature with the analytic kinematics; it is narrower than the product linearised at one point
+    where the curve bends; its log-normaliser is the bound F = E_q[log N_a + ℓ − log q] (by quadrature), below the
+    exact log ∫ N_a N(y | T, σ²) (a 2-D grid integral)."""
+    from numpy.polynomial.hermite_e import hermegauss
+
+    from pinvi.inference.warmstart import LinearisedProduct
+    from pinvi.transformations.frames import FramePosition
+    target = _planar2_target(FramePosition("ee", rows=[0]), 1)
+    mu = np.array([[0.3, 1.2], [-0.6, 0.9]])
+    Sa = np.stack([np.diag([0.15, 0.25]), np.array([[0.2, 0.05], [0.05, 0.1]])])
+    y, std = np.array([1.1]), 0.05
+    z, w = hermegauss(60)
+    Z = np.stack(np.meshgrid(z, z, indexing="ij"), -1).reshape(-1, 2)
+    W = np.outer(w, w).ravel() / (2 * np.pi)
+    g = np.linspace(-3.0, 3.0, 1501)                                 # the exact normaliser's grid (±3 rad)
+    G, cell = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2), (g[1] - g[0]) ** 2
+    lik = np.exp(-0.5 * ((y[0] - _tip_x(G)[0]) / std) ** 2) / np.sqrt(2 * np.pi * std ** 2)
+    for j in range(2):
+        lp = LinearisedProduct(GaussianMixture.from_covariances(mu[j:j + 1], Sa[j:j + 1]), target, "objective", std)
+        prior = np.linalg.inv(Sa[j])
+        lin = lp.at(y, iterations=3).covariances[0]
+        for rounds, converged in ((0, False), (40, True)):
+            qv, info = lp.variational(y, rounds=rounds, beta=0.5, n=4000, iterations=3, rng=10, return_info=True)
+            m, P = qv.means[0], qv.covariances[0]
+            L = np.linalg.cholesky(P)
+            T, J = _tip_x(m + Z @ L.T)
+            lam = prior + np.einsum("n,ni,nj->ij", W, J, J) / std ** 2
+            grad = prior @ (mu[j] - m) + np.einsum("n,ni,n->i", W, J, y[0] - T) / std ** 2
+            # the remaining Newton step in the component's own units, and Λ against its fixed-point value
+            step = np.linalg.norm(np.linalg.solve(L, np.linalg.solve(lam, grad)))
+            ratio = np.linalg.eigvals(P @ lam).real
+            if converged:
+                assert step < 0.03
+                np.testing.assert_allclose(ratio, 1.0, atol=0.03)
+                assert np.linalg.det(P) < 0.9 * np.linalg.det(lin)   # narrower where the curve bends
+                # the bound F = E_q[log N_a + ℓ − log q] (quadrature) and the exact log ∫ N_a N(y | T, σ²) (grid)
+                X = m + Z @ L.T
+                F = W @ (multivariate_normal(mu[j], Sa[j]).logpdf(X) - multivariate_normal(m, P).logpdf(X)
+                         - 0.5 * ((y[0] - _tip_x(X)[0]) / std) ** 2 - 0.5 * np.log(2 * np.pi * std ** 2))
+                assert info.log_normaliser == pytest.approx(F, abs=0.05)
+                assert info.log_normaliser < np.log(np.sum(multivariate_normal(mu[j], Sa[j]).pdf(G) * lik) * cell)
+            else:                                                    # the point linearisation is not there
+                assert step > 0.2 or np.max(np.abs(ratio - 1.0)) > 0.2
+
+
+def test_variational_product_bad_input():
+    from pinvi.inference.warmstart import LinearisedProduct
+    from pinvi.transformations.joints import JointCoordinates
+    lp = LinearisedProduct(_mixture(np.random.default_rng(11), 2), _planar2_target(JointCoordinates([0, 1]), 2),
+                           "objective", 0.1)
+    for bad, match in (({"n": 3}, "even"), ({"n": 0}, "n must be"), ({"beta": 0.0}, "beta"), ({"beta": 1.5}, "beta"),
+                       ({"rounds": -1}, "rounds"), ({"iterations": 1.5}, "iterations")):
+        with pytest.raises(ValueError, match=match):
+            lp.variational([0.0, 0.0], **bad)
+    with pytest.raises(ValueError, match="y"):
+        lp.variational([np.nan, 0.0])
+    with pytest.raises(ValueError, match="iterations"):
+        lp.at([0.0, 0.0], iterations=-1)

@@ -36,13 +36,15 @@ __all__ = ["ProductInfo", "gaussian_product", "observe", "product", "prune", "in
 
 @dataclass
 class ProductInfo:
-    """How a product came out: log_normaliser = log ∫ q_A q_B (or log ∫ q(x) N(y | Hx + h, R) dx), the number
-    of candidate components (K_A K_B), the number kept, and the normalised mass of the dropped ones."""
+    """How a product came out: log_normaliser = log ∫ q_A q_B (or log ∫ q(x) N(y | Hx + h, R) dx; a lower bound
+    of it for a product fitted variationally), the number of candidate components (K_A K_B), the number kept, the
+    normalised mass of the dropped ones, and the target evaluations spent (0 in closed form)."""
 
     log_normaliser: float
     candidates: int
     kept: int
     mass_dropped: float
+    evaluations: int = 0
 
 
 def _chol(S, what):

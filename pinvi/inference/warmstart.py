@@ -15,7 +15,10 @@ Starts (each returns chart points X (N, nv), one per query unless said otherwise
   per component, multiplied in closed form (`pinvi.distributions.product.observe`). The Jacobians, the Kalman gains
   and the updated factors do not depend on y and are computed once; for a batch of queries only the component
   weights π_a N(y | T(μ_a), J_a Σ_a J_aᵀ + σ² I) and the shifted means μ_a + K_a (y − T(μ_a)) are new.
-  `.sample(Y, rng)` one start per query, `.at(y)` the product as a `GaussianMixture`.
+  `.sample(Y, rng)` one start per query, `.at(y)` the product as a `GaussianMixture`; `.variational(y)` the
+  product fitted per component by expected Gauss–Newton (the objective's curvature averaged over each component
+  instead of taken at its mean, weights from each component's ELBO): about a hundred evaluations per component,
+  much closer to a direct fit where the objective bends across q_A's components.
 
 `polish(problem, model, y, n, rng, iters)`: n samples of q(x | y) followed by at most `iters` IK steps each (the
 minimum-norm Gauss–Newton step moves a sample only across the constraints, so the samples keep their spread along
@@ -35,9 +38,10 @@ import numpy as np
 from scipy.special import log_softmax, logsumexp
 
 from pinvi.distributions import ConditionalGaussianMixture, GaussianMixture
-from pinvi.distributions.product import innovation_factor, kalman_update, log_evidence, observe
+from pinvi.distributions.product import ProductInfo, innovation_factor, kalman_update, log_evidence, observe, prune
 from pinvi.errors import check_batch, check_finite
 from pinvi.ik import solve_ik, term_jacobians
+from pinvi.linalg import covariance_factor_of_precision, tri_inv
 from pinvi.target import Target
 
 __all__ = ["fitted_model", "drop_terms", "uniform_starts", "posture_starts", "mixture_starts", "ConditionalStarts",
@@ -195,17 +199,11 @@ class LinearisedProduct:
         mean = self.q.means[k] + np.einsum("ndm,nm->nd", self.gain[k], Y - self.T[k])
         return mean + np.einsum("nde,ne->nd", self.chol[k], rng.standard_normal(mean.shape))
 
-    def at(self, y, max_components=None, mass=None, iterations=0, return_info=False):
-        """The product at one y (m,) as a `GaussianMixture` (pruned as `pinvi.distributions.product.prune`).
-
-        iterations: re-linearisations of T at each component's updated mean (the iterated Kalman update: a
-        Gauss–Newton minimisation of ½‖x − μ_a‖²_{Σ_a⁻¹} + ½‖y − T(x)‖²/σ² per component), each costing K
-        evaluations of the target; 0 is the closed-form product with T linearised at the means of q_A.
-        """
-        y = check_finite("y", y).reshape(-1)
-        q, mu, Sigma = self.q, self.q.means, None
-        T, J = self.T, self.J
-        x = mu
+    def _relinearised(self, y, iterations):
+        """The iterated Kalman update per component (in q_A's order): the points x (K, D) where T was last
+        linearised, T(x) (K, m) and its Jacobian (K, m, D); `iterations` · K evaluations of the target."""
+        q, mu = self.q, self.q.means
+        T, J, x, Sigma = self.T, self.J, mu, None
         for _ in range(int(iterations)):
             if Sigma is None:
                 Sigma = q.covariances
@@ -214,9 +212,90 @@ class LinearisedProduct:
             x = mu + np.einsum("kdm,km->kd", gain, y - T - np.einsum("kmd,kd->km", J, mu - x))
             tj = term_jacobians(self.target, x)
             T, J = tj.terms[self.term][0], tj.terms[self.term][3]
+        return x, T, J
+
+    def at(self, y, max_components=None, mass=None, iterations=0, return_info=False):
+        """The product at one y (m,) as a `GaussianMixture` (pruned as `pinvi.distributions.product.prune`).
+
+        iterations: re-linearisations of T at each component's updated mean (the iterated Kalman update: a
+        Gauss–Newton minimisation of ½‖x − μ_a‖²_{Σ_a⁻¹} + ½‖y − T(x)‖²/σ² per component), each costing K
+        evaluations of the target; 0 is the closed-form product with T linearised at the means of q_A.
+        """
+        y = check_finite("y", y).reshape(-1)
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+            raise ValueError(f"iterations must be a non-negative int, got {iterations!r}")
+        x, T, J = self._relinearised(y, iterations)
         offset = T - np.einsum("kmd,kd->km", J, x)
-        return observe(q, J, y, self.R, offset=offset, max_components=max_components, mass=mass,
-                       return_info=return_info)
+        out = observe(self.q, J, y, self.R, offset=offset, max_components=max_components, mass=mass,
+                      return_info=return_info)
+        if return_info:
+            out[1].evaluations = int(iterations) * self.n_components
+        return out
+
+    def variational(self, y, rounds=5, n=16, beta=0.7, iterations=3, rng=None, max_components=None, mass=None,
+                    return_info=False):
+        """The product at one y (m,) fitted per component by expected Gauss–Newton: a `GaussianMixture`.
+
+        For component a of q_A, N(μ_a, Σ_a), and ℓ(x) = log N(y | T(x), σ² I), the Gaussian q_a = N(m, Λ⁻¹) that
+        maximises F_a = E_q[log N(x | μ_a, Σ_a) + ℓ(x)] + H[q] has Λ = Σ_a⁻¹ + E_q[−∇²ℓ] and Σ_a⁻¹ (μ_a − m) +
+        E_q[∇ℓ] = 0 (the Gaussian variational fixed point). With the Gauss–Newton curvature JᵀJ/σ² of ℓ, averaged
+        over q instead of taken at one point, the component narrows where T bends across it (the linearisation at
+        its mean, `at`, keeps q_A's width along the directions T does not see at the mean, and misses y there).
+        Starting from the iterated Kalman update (`iterations`, as `at`), `rounds` damped natural-gradient steps
+
+            Λ ← (1 − β) Λ + β (Σ_a⁻¹ + Ê[J(x)ᵀ J(x)] / σ²),
+            m ← m + β Λ⁻¹ (Σ_a⁻¹ (μ_a − m) + Ê[J(x)ᵀ (y − T(x))] / σ²),
+
+        the expectations from n antithetic samples of the current q_a (exact for a linear T: one round with β = 1
+        is then the closed-form product). The weights are π_a exp(F_a) normalised, F_a = −KL(q_a ‖ N(μ_a, Σ_a)) +
+        Ê[ℓ] from n fresh samples: the weights of the ELBO of q_A(x) N(y | T(x), σ²) for fixed components that
+        do not overlap, and log Σ_a π_a exp(F_a) ≤ log ∫ q_A(x) N(y | T(x), σ²) dx (the info's log_normaliser; an
+        equality when T is linear). Costs K (iterations + rounds · n + n) evaluations of the target (its kinematics
+        with Jacobians). Pruned as `pinvi.distributions.product.prune`; with return_info also a `ProductInfo`.
+        """
+        y = check_finite("y", y).reshape(-1)
+        for name, v, least in (("rounds", rounds, 0), ("iterations", iterations, 0), ("n", n, 2)):
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < least:
+                raise ValueError(f"{name} must be an int >= {least}, got {v!r}")
+        if n % 2:
+            raise ValueError(f"n must be even (antithetic pairs), got {n}")
+        if not 0 < beta <= 1:
+            raise ValueError(f"beta (the step) must be in (0, 1], got {beta!r}")
+        rng = _rng(rng)
+        q, s2, n = self.q, self.std ** 2, int(n)
+        mu, La = q.means, q.chol
+        K, D = mu.shape
+        La_inv = tri_inv(La, "q_A's factor")
+        prior = np.swapaxes(La_inv, 1, 2) @ La_inv                              # Σ_a⁻¹
+        m, T, J = self._relinearised(y, iterations)
+        lam = prior + np.einsum("kmd,kme->kde", J, J) / s2
+
+        def draw(L):
+            eta = rng.standard_normal((K, n // 2, D))
+            return m[:, None, :] + np.einsum("kab,knb->kna", L, np.concatenate([eta, -eta], axis=1))
+
+        for _ in range(int(rounds)):
+            X = draw(covariance_factor_of_precision(lam))
+            tj = term_jacobians(self.target, X.reshape(-1, D))
+            u, Jx = tj.terms[self.term][0].reshape(K, n, -1), tj.terms[self.term][3].reshape(K, n, -1, D)
+            grad = np.einsum("kde,ke->kd", prior, mu - m) + np.einsum("knmd,knm->kd", Jx, y - u) / (n * s2)
+            lam = (1.0 - beta) * lam + beta * (prior + np.einsum("knmd,knme->kde", Jx, Jx) / (n * s2))
+            lam = 0.5 * (lam + np.swapaxes(lam, 1, 2))
+            m = m + beta * np.linalg.solve(lam, grad[..., None])[..., 0]
+        L = covariance_factor_of_precision(lam)
+        u = self.target.evaluate_terms(draw(L).reshape(-1, D), grad=False)[self.term][0].reshape(K, n, -1)
+        ell = -0.5 * np.sum((y - u) ** 2, axis=-1).mean(1) / s2 - 0.5 * y.size * np.log(2.0 * np.pi * s2)
+        # KL(N(m, L Lᵀ) ‖ N(μ_a, Σ_a)) = ½ (tr(Σ_a⁻¹ L Lᵀ) + ‖La⁻¹ (μ_a − m)‖² − D + log|Σ_a| − log|L Lᵀ|)
+        w = np.einsum("kab,kb->ka", La_inv, mu - m)
+        half_logdet = np.sum(np.log(np.diagonal(La, axis1=1, axis2=2)) - np.log(np.diagonal(L, axis1=1, axis2=2)), 1)
+        kl = 0.5 * (np.sum((La_inv @ L) ** 2, axis=(1, 2)) + np.sum(w * w, axis=1) - D) + half_logdet
+        lw = q.log_weights - kl + ell
+        idx, dropped = prune(lw, max_components, mass)
+        out = GaussianMixture(m[idx], chol=L[idx], logits=lw[idx] - logsumexp(lw[idx]), metadata=dict(q.metadata))
+        if not return_info:
+            return out
+        return out, ProductInfo(float(logsumexp(lw)), K, len(idx), dropped,
+                                K * (int(iterations) + int(rounds) * n + n))
 
 
 def scale_components(q, target, n=64, rounds=2, rng=None, limits=(0.25, 4.0)):

@@ -20,6 +20,14 @@ of every iteration. Each iteration alternates a warm-started VI update of q (`pi
 the one loop, with any rule and hooks) and an Adam step on θ (`pinvi.inference.adam.Adam`, a cosine step-size
 schedule). MAP: `priors` {name: prior} add (1/N) Σ log prior(θ) to the objective.
 
+**Chains for high dimension** (`expectation="hmc"`). In high dimension a VI fit under-covers p and the weights
+degenerate (learn-talos, 34-D: ESS 2–20 of 10⁵), so the IS expectation carries q's shape into θ̂. Then q serves as
+initialiser and proposal of persistent MCMC chains that leave p(· | θ) invariant: every iteration an independence
+Metropolis–Hastings move proposed by q (accepted with min(1, w(x')/w(x)), w = p̃/q, both at the current θ and q:
+the jump between modes with q's masses) and k HMC transitions in coordinates whitened by q's (later the chains')
+covariance; E_p[score] is the average over the chains' states (stochastic approximation: Younes 1989, Tieleman
+2008). `standard_errors(..., draws=)` takes the Fisher information from draws of p (`hmc_draws`) instead of IS.
+
 **Parameters and their constraints.** A learnable parameter is named "term.key" (a term of the target and a
 parameter of its expert, `expert.params`); it is shared (no per-sample values). Adam works on free
 coordinates φ: "real" θ = φ; "positive" θ = exp φ (widths); "unit" θ = sigmoid φ (a Uni-Gauss weight);
@@ -53,6 +61,7 @@ from scipy.special import expit, logit, logsumexp, softmax
 from pinvi.distributions.io import model_from_state, model_state
 from pinvi.errors import NonFiniteError, check_finite
 from pinvi.evaluation.hmc import HMC
+from pinvi.evaluation.hmc import ess as chain_ess
 from pinvi.files import FileFormatError, atomic_write, read_checkpoint_file, read_npz, save_npz, write_checkpoint
 from pinvi.inference.adam import Adam
 from pinvi.inference.hooks import cosine
@@ -64,13 +73,14 @@ from pinvi.inference.rules import Adam as AdamRule
 __all__ = ["CONSTRAINTS", "Parameters", "NormalPrior", "LogNormalPrior", "DirichletPrior", "learn",
            "contrastive_divergence", "LearnResult", "HISTORY_KEYS", "LEARNED_FORMAT", "CHECKPOINT_FORMAT",
            "save_learned", "load_learned", "check_data", "log_normaliser", "held_out_log_likelihood",
-           "score_covariance", "standard_errors", "expected_scores", "theta_gradient", "tune_hmc"]
+           "score_covariance", "standard_errors", "expected_scores", "theta_gradient", "tune_hmc", "Whitened",
+           "whitening", "hmc_moves", "hmc_draws"]
 
 CONSTRAINTS = ("real", "positive", "unit", "simplex")
 LEARNED_FORMAT = "pinvi-learned/1"
 CHECKPOINT_FORMAT = "pinvi-learn-checkpoint/1"
 HISTORY_KEYS = ("iteration", "objective", "log_z", "ess", "ess_fraction", "refits", "q_neg_elbo", "accept",
-                "grad_norm", "lr_scale", "evaluations", "seconds")
+                "q_accept", "grad_norm", "lr_scale", "evaluations", "seconds")
 
 
 def default_constraint(key):
@@ -413,27 +423,50 @@ def held_out_log_likelihood(target, X, q, n=100_000, rng=None):
             "data_stderr": data_se, "log_z": z.log_z, "log_z_stderr": z.stderr, "ess": z.ess, "n": z.n}
 
 
-def score_covariance(parameters, q, n=20_000, rng=None, free=False, chunk=20_000):
-    """Cov_p[∂ log p̃/∂θ] (the Fisher information per demonstration of the exponential-family-like model p(x|θ))
-    by self-normalised importance sampling with q: (P, P) over `parameters.flat` entries (free coordinates φ if
-    `free`), and the ESS."""
-    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-    X = q.sample(n, rng)
-    lw, S = _lw_and_scores(parameters, q, X, chunk)
+def score_covariance(parameters, q=None, n=20_000, rng=None, free=False, chunk=20_000, draws=None):
+    """Cov_p[∂ log p̃/∂θ] (the Fisher information per demonstration of the exponential-family-like model p(x|θ)):
+    (P, P) over `parameters.flat` entries (free coordinates φ if `free`), and an effective sample size. By
+    self-normalised importance sampling with n draws of q (ESS of the weights), or, with `draws` (configurations
+    drawn from p, (N, dim) or chains (C, N, dim), e.g. `hmc_draws`), their plain covariance (for chains the ESS is
+    the smallest over the score entries, `pinvi.evaluation.hmc.ess`, else N). A VI fit under-covers p in high
+    dimension, and with degenerate weights the IS covariance carries q's shape: give draws there."""
+    if draws is not None:
+        D = np.asarray(draws, float)
+        X = check_data("draws", D.reshape(-1, D.shape[-1]) if D.ndim == 3 else D, int(parameters.target.dim))
+        S = {}
+        for s in range(0, len(X), chunk):
+            for k, v in parameters.scores(X[s:s + chunk])[1].items():
+                S.setdefault(k, []).append(v)
+        S = {k: np.concatenate(v) for k, v in S.items()}
+        lw = np.zeros(len(X))
+    else:
+        if q is None:
+            raise ValueError("give q (an importance sampler) or draws (configurations drawn from p)")
+        rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        X = q.sample(n, rng)
+        lw, S = _lw_and_scores(parameters, q, X, chunk)
+    N = len(X)
     if free:
-        S = parameters.free_grad({k: np.broadcast_to(v, (n,) + v.shape) for k, v in parameters.values().items()}, S)
-    F = np.concatenate([S[k].reshape(n, -1) for k in parameters.names], axis=1)
+        S = parameters.free_grad({k: np.broadcast_to(v, (N,) + v.shape) for k, v in parameters.values().items()}, S)
+    F = np.concatenate([S[k].reshape(N, -1) for k in parameters.names], axis=1)
     w = np.exp(lw - logsumexp(lw))
     mu = w @ F
     C = (F - mu).T @ ((F - mu) * w[:, None])
-    return C, float(1.0 / np.sum(w**2))
+    if draws is None:
+        return C, float(1.0 / np.sum(w**2))
+    if D.ndim == 3:
+        return C * N / (N - 1), float(np.min(chain_ess(F.reshape(D.shape[0], D.shape[1], -1))))
+    return C * N / (N - 1), float(N)
 
 
-def standard_errors(parameters, q, n_data, n=20_000, rng=None):
+def standard_errors(parameters, q=None, n_data=None, n=20_000, rng=None, draws=None):
     """Asymptotic standard errors of the maximum-likelihood θ̂ from n_data independent demonstrations:
-    √diag(I⁻¹ / n_data), I = Cov_p[score] (`score_covariance`; a pseudo-inverse where I is singular, e.g. the
-    weights on a simplex). Returns (se in the order of `parameters.columns()`, ESS)."""
-    C, e = score_covariance(parameters, q, n, rng)
+    √diag(I⁻¹ / n_data), I = Cov_p[score] (`score_covariance`, by IS with q or from `draws` of p; a pseudo-inverse
+    where I is singular, e.g. the weights on a simplex). Returns (se in the order of `parameters.columns()`,
+    effective sample size)."""
+    if n_data is None or n_data < 1:
+        raise ValueError(f"n_data must be the number of demonstrations (≥ 1), got {n_data!r}")
+    C, e = score_covariance(parameters, q, n, rng, draws=draws)
     return np.sqrt(np.clip(np.diag(np.linalg.pinv(C)), 0.0, None) / float(n_data)), e
 
 
@@ -454,21 +487,78 @@ def theta_gradient(parameters, data, expected, priors=None):
     return g
 
 
+# ------------------------------------------------------------------------------------------ whitened HMC
+class Whitened:
+    """p̃ in whitened coordinates z, x = m + L z (a dense metric for HMC, whose mass matrix is diagonal):
+    log p̃_z(z) = log p̃(m + L z), ∇_z = Lᵀ ∇_x (a linear map: no Jacobian term, the same density up to a
+    constant, so draws of z map to draws of p)."""
+
+    exact_gradient = True
+
+    def __init__(self, target, mean, chol):
+        self.target = target
+        self.mean, self.chol = np.asarray(mean, float), np.asarray(chol, float)
+        self.dim = int(target.dim)
+        if self.mean.shape != (self.dim,) or self.chol.shape != (self.dim, self.dim):
+            raise ValueError(f"mean and chol must have shapes ({self.dim},) and ({self.dim}, {self.dim})")
+        self.name = getattr(target, "name", "target") + " (whitened)"
+
+    def to_x(self, Z):
+        return self.mean + np.asarray(Z, float) @ self.chol.T
+
+    def to_z(self, X):
+        return np.linalg.solve(self.chol, (np.asarray(X, float) - self.mean).T).T
+
+    def log_prob_and_grad(self, Z):
+        lp, g = self.target.log_prob_and_grad(self.to_x(Z))
+        return lp, g @ self.chol
+
+
+def whitening(target, X):
+    """`Whitened` coordinates for `target` from configurations X (N, dim): their mean and the Cholesky factor of
+    their covariance (a 10⁻¹⁰-relative ridge keeps it positive definite)."""
+    X = check_data("X", X, int(target.dim))
+    if len(X) < 2:
+        raise ValueError("whitening needs at least two configurations")
+    C = np.atleast_2d(np.cov(X.T))
+    return Whitened(target, X.mean(axis=0), np.linalg.cholesky(C + 1e-10 * np.trace(C) / len(C) * np.eye(len(C))))
+
+
+def hmc_moves(target, X, k, n_leapfrog, step_size, *, inv_mass=None, jitter=0.0, target_accept=0.8, seed=0):
+    """k HMC transitions (`pinvi.evaluation.hmc.HMC`, no adaptation) of the chains X (C, dim) on `target`, then the
+    step size nudged towards the acceptance goal, log ε += clip(mean acceptance statistic − target_accept, ±0.5)
+    (θ moves between calls, so the step size follows). Returns (HMCResult, new step size)."""
+    sampler = HMC(target, n_chains=len(X), n_leapfrog=n_leapfrog, step_size=step_size, jitter=jitter,
+                  adapt_mass=False, inv_mass=inv_mass, seed=seed)
+    res = sampler.run(X, n_draws=k, n_warmup=0)
+    stat = float(np.mean(res.accept_stat))
+    return res, float(step_size * np.exp(np.clip(stat - target_accept, -0.5, 0.5)))
+
+
+def hmc_draws(target, x0, n_draws, n_warmup=100, metric=None, n_leapfrog=16, step_size=0.1, seed=0):
+    """Draws of p ∝ p̃ by HMC in whitened coordinates (`whitening` of `metric`, configurations (M, dim), default
+    x0): chains started at x0 (C, dim), a warm-up of `n_warmup` iterations (one dual-averaged step size; the
+    whitened mass left at one), then `n_draws` per chain. HMC does not jump between separated modes: the chains
+    keep the mode shares of x0, so start them at draws of p (e.g. `LearnResult.chains`, which q's independence
+    moves keep at p's shares). Returns (draws (C, n_draws, dim), the HMCResult in whitened coordinates)."""
+    x0 = check_data("x0", x0, int(target.dim))
+    W = whitening(target, x0 if metric is None else metric)
+    res = HMC(W, n_chains=len(x0), n_leapfrog=n_leapfrog, step_size=step_size, shared_step=True, adapt_mass=False,
+              seed=seed).run(W.to_z(x0), n_draws=n_draws, n_warmup=n_warmup)
+    return W.to_x(res.samples.reshape(-1, W.dim)).reshape(res.samples.shape), res
+
+
 # ------------------------------------------------------------------------------------------ estimators
-class _ImportanceEstimator:
-    """E_p by self-normalised IS with a mixture q, warm-started VI updates of q each iteration."""
+class _QEstimator:
+    """What the estimators built on q share: q's replacement on a schedule (`refresh`) and its warm-started VI
+    updates (`pinvi.inference.loop.run`), and q in the checkpoint."""
 
-    name = "pinvi"
-
-    def __init__(self, parameters, q, rule, hooks, samples, q_steps, refit_ess, refit_steps, chunk, seed,
-                 refresh=None, refresh_every=None):
+    def __init__(self, parameters, q, rule, hooks, q_steps, seed, refresh, refresh_every):
         self.parameters, self.q, self.rule, self.hooks = parameters, q, rule, list(hooks)
+        self.q_steps, self.seed = q_steps, seed
         self.refresh, self.refresh_every = refresh, refresh_every
         self.refreshes = 0
-        self.samples, self.q_steps, self.refit_ess, self.refit_steps = samples, q_steps, refit_ess, refit_steps
-        self.chunk, self.seed = chunk, seed
         self.objective = ELBO(parameters.target)
-        self.refits = 0
 
     def _update(self, it, steps, tag):
         res = run(self.objective, self.q, self.rule, Budget(steps=steps), hooks=self.hooks, decay=None,
@@ -477,9 +567,9 @@ class _ImportanceEstimator:
             raise NonFiniteError(f"the VI update of q in iteration {it + 1}: {res.stopped}")
         return res
 
-    def expectation(self, it, rng):
-        evaluations = 0
-        neg_elbo = float("nan")
+    def _refresh_and_update(self, it):
+        """q replaced (every refresh_every iterations) and updated (q_steps VI steps); (evaluations, −ELBO)."""
+        evaluations, neg_elbo = 0, float("nan")
         if self.refresh is not None and it > 0 and it % self.refresh_every == 0:
             fresh = self.refresh(self.parameters.target, it)
             model, spent = fresh if isinstance(fresh, tuple) else (fresh, 0)
@@ -492,6 +582,43 @@ class _ImportanceEstimator:
             res = self._update(it, self.q_steps, 0)
             evaluations += res.evaluations
             neg_elbo = res.history["neg_elbo"][-1]
+        return evaluations, neg_elbo
+
+    def _q_state(self):
+        out = {f"model/{k}": v for k, v in model_state(self.q).items()}
+        out["refreshes"] = np.array(self.refreshes)
+        return out
+
+    def _load_q(self, state, where):
+        saved = model_from_state({k[6:]: v for k, v in state.items() if k.startswith("model/")}, where)
+        if saved.family != self.q.family or saved.dim != self.q.dim:
+            raise FileFormatError(f"cannot resume: {where} holds a {saved.family} model of dimension {saved.dim}")
+        if saved.n_components != self.q.n_components:
+            self.q = saved
+        else:
+            self.q.replace_params(saved.params)
+        self.refreshes = int(state["refreshes"])
+
+    def _q_signature(self):
+        return {"q_steps": self.q_steps, "rule": {k: _plain(v) for k, v in self.rule.settings().items()},
+                "hooks": [type(h).__name__ for h in self.hooks], "q_components": self.q.n_components,
+                "refresh_every": self.refresh_every if self.refresh is not None else None}
+
+
+class _ImportanceEstimator(_QEstimator):
+    """E_p by self-normalised IS with a mixture q, warm-started VI updates of q each iteration."""
+
+    name = "pinvi"
+
+    def __init__(self, parameters, q, rule, hooks, samples, q_steps, refit_ess, refit_steps, chunk, seed,
+                 refresh=None, refresh_every=None):
+        super().__init__(parameters, q, rule, hooks, q_steps, seed, refresh, refresh_every)
+        self.samples, self.refit_ess, self.refit_steps = samples, refit_ess, refit_steps
+        self.chunk = chunk
+        self.refits = 0
+
+    def expectation(self, it, rng):
+        evaluations, neg_elbo = self._refresh_and_update(it)
         refits = 0
         while True:
             X = self.q.sample(self.samples, rng)
@@ -507,30 +634,123 @@ class _ImportanceEstimator:
         self.refits += refits
         log_z = float(logsumexp(lw) - np.log(self.samples))
         return E, {"log_z": log_z, "ess": ess, "ess_fraction": ess / self.samples, "refits": self.refits,
-                   "q_neg_elbo": neg_elbo, "accept": float("nan"), "evaluations": evaluations}
+                   "q_neg_elbo": neg_elbo, "accept": float("nan"), "q_accept": float("nan"),
+                   "evaluations": evaluations}
 
     def state_dict(self):
-        out = {f"model/{k}": v for k, v in model_state(self.q).items()}
-        out["refits"] = np.array(self.refits)
-        out["refreshes"] = np.array(self.refreshes)
+        return {**self._q_state(), "refits": np.array(self.refits)}
+
+    def load_state_dict(self, state, where):
+        self._load_q(state, where)
+        self.refits = int(state["refits"])
+
+    def signature(self):
+        return {"samples": self.samples, "refit_ess": self.refit_ess, "refit_steps": self.refit_steps,
+                **self._q_signature()}
+
+
+class _ChainEstimator(_QEstimator):
+    """E_p by persistent MCMC chains initialised and moved by q (expectation="hmc"; see `learn`): each iteration an
+    independence Metropolis–Hastings move proposed by q (the jump between modes, with q's masses) and k HMC
+    transitions in coordinates whitened by q's (then the chains') covariance (the local correction of q's shape);
+    E_p[score] is the average over the chains' states."""
+
+    name = "pinvi"
+
+    def __init__(self, parameters, q, rule, hooks, q_steps, chains, hmc_steps, n_leapfrog, burn_in, rewhiten_every,
+                 q_moves, chunk, seed, refresh=None, refresh_every=None):
+        super().__init__(parameters, q, rule, hooks, q_steps, seed, refresh, refresh_every)
+        self.chains, self.hmc_steps, self.n_leapfrog, self.burn_in = chains, hmc_steps, n_leapfrog, burn_in
+        self.rewhiten_every, self.q_moves, self.chunk = rewhiten_every, q_moves, chunk
+        self.X = self.step_size = self.white = None
+        self.buffer = []
+        self.moves = 0
+
+    def _seed(self, it, tag):
+        return [int(np.sum(self.seed)), it, tag]
+
+    def _start(self, it, rng):
+        """Chains at draws of q, whitened by the covariance of 20·dim draws, then `burn_in` HMC iterations with a
+        dual-averaged step size."""
+        target = self.parameters.target
+        self.white = whitening(target, self.q.sample(max(1000, 20 * int(target.dim)), rng))
+        X0 = self.q.sample(self.chains, rng)
+        res = HMC(self.white, n_chains=self.chains, n_leapfrog=self.n_leapfrog, step_size=0.1, shared_step=True,
+                  adapt_mass=False, seed=self._seed(it, 1)).run(self.white.to_z(X0), n_draws=0,
+                                                                n_warmup=self.burn_in)
+        self.X = self.white.to_x(res.warmup_samples[:, -1]) if self.burn_in else X0
+        self.step_size = float(np.mean(res.step_size))
+        return res.evaluations
+
+    def expectation(self, it, rng):
+        target = self.parameters.target
+        evaluations, neg_elbo = self._refresh_and_update(it)
+        if self.X is None:
+            evaluations += self._start(it, rng)
+        # q's independence move: propose x' ~ q, accept with min(1, [p̃(x')/q(x')] / [p̃(x)/q(x)]), both at the
+        # current θ and q (θ moved since the chains' last log p̃: it is evaluated afresh, with the proposals)
+        Xp = self.q.sample(self.chains, rng)
+        both = np.concatenate([self.X, Xp]) if self.q_moves else Xp
+        lp_both = np.asarray(target.log_prob(both), float)
+        evaluations += len(both)
+        lp_p = lp_both[-self.chains:]
+        lw_p = lp_p - self.q.log_prob(Xp)
+        ok = np.isfinite(lw_p)
+        if self.q_moves:
+            lw_x = lp_both[:self.chains] - self.q.log_prob(self.X)
+            take = ok & (np.log(rng.random(self.chains)) < lw_p - lw_x)
+            self.X = self.X.copy()
+            self.X[take] = Xp[take]
+            q_accept = float(np.mean(take))
+            self.moves += int(take.sum())
+        else:
+            q_accept = float("nan")
+        lw = lw_p[ok]
+        ess = float(np.exp(2 * logsumexp(lw) - logsumexp(2 * lw))) if lw.size else 0.0
+        log_z = float(logsumexp(lw) - np.log(self.chains)) if lw.size else float("-inf")
+        # k HMC transitions in the whitened coordinates
+        res, self.step_size = hmc_moves(self.white, self.white.to_z(self.X), self.hmc_steps, self.n_leapfrog,
+                                        self.step_size, jitter=0.5, seed=self._seed(it, 2))
+        evaluations += res.evaluations
+        states = self.white.to_x(res.samples.reshape(-1, self.white.dim))
+        self.X = states.reshape(res.samples.shape)[:, -1].copy()
+        S = {}
+        for s in range(0, len(states), self.chunk):
+            for k, v in self.parameters.scores(states[s:s + self.chunk])[1].items():
+                S.setdefault(k, []).append(v)
+        E = {k: np.concatenate(v).mean(axis=0) for k, v in S.items()}
+        if self.rewhiten_every:
+            self.buffer.append(states)
+            if len(self.buffer) >= self.rewhiten_every:
+                self.white = whitening(target, np.concatenate(self.buffer))
+                self.buffer = []
+        return E, {"log_z": log_z, "ess": ess, "ess_fraction": ess / self.chains, "refits": 0,
+                   "q_neg_elbo": neg_elbo, "accept": float(res.accepted.mean()), "q_accept": q_accept,
+                   "evaluations": evaluations}
+
+    def state_dict(self):
+        out = {**self._q_state(), "moves": np.array(self.moves), "started": np.array(self.X is not None)}
+        if self.X is not None:
+            out.update(X=self.X.copy(), step_size=np.array(self.step_size),
+                       white_mean=self.white.mean.copy(), white_chol=self.white.chol.copy(),
+                       buffer=np.stack(self.buffer) if self.buffer else np.zeros((0, 0, int(self.q.dim))))
         return out
 
     def load_state_dict(self, state, where):
-        saved = model_from_state({k[6:]: v for k, v in state.items() if k.startswith("model/")}, where)
-        if saved.family != self.q.family or saved.dim != self.q.dim:
-            raise FileFormatError(f"cannot resume: {where} holds a {saved.family} model of dimension {saved.dim}")
-        if saved.n_components != self.q.n_components:
-            self.q = saved
-        else:
-            self.q.replace_params(saved.params)
-        self.refits = int(state["refits"])
-        self.refreshes = int(state["refreshes"])
+        self._load_q(state, where)
+        self.moves = int(state["moves"])
+        if bool(state["started"]):
+            X = np.asarray(state["X"], float)
+            if X.shape != (self.chains, self.q.dim):
+                raise FileFormatError(f"cannot resume: {where} holds chains of shape {X.shape}")
+            self.X, self.step_size = X, float(state["step_size"])
+            self.white = Whitened(self.parameters.target, state["white_mean"], state["white_chol"])
+            self.buffer = [np.asarray(b, float) for b in state["buffer"]]
 
     def signature(self):
-        return {"samples": self.samples, "q_steps": self.q_steps, "refit_ess": self.refit_ess,
-                "refit_steps": self.refit_steps, "rule": {k: _plain(v) for k, v in self.rule.settings().items()},
-                "hooks": [type(h).__name__ for h in self.hooks], "q_components": self.q.n_components,
-                "refresh_every": self.refresh_every if self.refresh is not None else None}
+        return {"expectation": "hmc", "chains": self.chains, "hmc_steps": self.hmc_steps,
+                "n_leapfrog": self.n_leapfrog, "burn_in": self.burn_in, "rewhiten_every": self.rewhiten_every,
+                "q_moves": self.q_moves, **self._q_signature()}
 
 
 class _ContrastiveEstimator:
@@ -546,19 +766,17 @@ class _ContrastiveEstimator:
 
     def expectation(self, it, rng):
         x0 = self.chains if self.persistent else self.data
-        sampler = HMC(self.parameters.target, n_chains=len(x0), n_leapfrog=self.n_leapfrog, step_size=self.step_size,
-                      jitter=0.0, adapt_mass=False, inv_mass=self.inv_mass, seed=[int(np.sum(self.seed)), it])
-        res = sampler.run(x0, n_draws=self.k, n_warmup=0)
+        res, self.step_size = hmc_moves(self.parameters.target, x0, self.k, self.n_leapfrog, self.step_size,
+                                        inv_mass=self.inv_mass, target_accept=self.target_accept,
+                                        seed=[int(np.sum(self.seed)), it])
         X = res.samples[:, -1]
-        accept = float(np.mean(res.accept_stat))
-        # θ moves (widths shrink): keep the step size near its goal, log ε += (mean acceptance statistic − 0.8)
-        self.step_size = float(self.step_size * np.exp(np.clip(accept - self.target_accept, -0.5, 0.5)))
         if self.persistent:
             self.chains = X.copy()
         _, S = self.parameters.scores(X)
         E = {k: v.mean(axis=0) for k, v in S.items()}
         return E, {"log_z": float("nan"), "ess": float("nan"), "ess_fraction": float("nan"), "refits": 0,
-                   "q_neg_elbo": float("nan"), "accept": float(res.accepted.mean()), "step_size": self.step_size,
+                   "q_neg_elbo": float("nan"), "accept": float(res.accepted.mean()), "q_accept": float("nan"),
+                   "step_size": self.step_size,
                    "evaluations": int(res.evaluations + len(X))}
 
     def state_dict(self):
@@ -596,6 +814,7 @@ class LearnResult:
     stopped: str = None
     model: object = None
     settings: dict = field(default_factory=dict)
+    chains: np.ndarray = None        # the final states of the chains (expectation="hmc"): draws of p(· | θ̂)
 
     def save(self, path, metadata=None):
         """The learned parameters with the target's description (`save_learned`)."""
@@ -718,7 +937,8 @@ def _optimise(method, parameters, X, estimator, *, iterations, lr, decay, priors
             elapsed = time.perf_counter() - t0
             row = {"iteration": it, "objective": objective, "log_z": info["log_z"], "ess": info["ess"],
                    "ess_fraction": info["ess_fraction"], "refits": info["refits"], "q_neg_elbo": info["q_neg_elbo"],
-                   "accept": info["accept"], "grad_norm": float(np.linalg.norm(flat)), "lr_scale": scale,
+                   "accept": info["accept"], "q_accept": info["q_accept"],
+                   "grad_norm": float(np.linalg.norm(flat)), "lr_scale": scale,
                    "evaluations": evaluations, "seconds": elapsed}
             row.update(zip(columns, parameters.flat(values)))
             for k in history:
@@ -742,10 +962,11 @@ def _optimise(method, parameters, X, estimator, *, iterations, lr, decay, priors
         save()
         raise
     save()
+    chains = getattr(estimator, "X", None)
     return LearnResult(method, parameters, parameters.values(), initial, history, it, evaluations,
                        time.perf_counter() - t0, status, stopped, getattr(estimator, "q", None),
                        {**settings, "lr": lr, "decay": decay, "iterations": iterations, "seed": _plain(seed),
-                        "priors": sorted(priors)})
+                        "priors": sorted(priors)}, None if chains is None else chains.copy())
 
 
 def _resume(path, signature, opt, rng, estimator, parameters, history):
@@ -776,9 +997,10 @@ def _prepare(target, data, parameters, initial, priors):
 
 # ------------------------------------------------------------------------------------------ the methods
 def learn(target, data, parameters, q, *, iterations=200, lr=0.02, decay=0.1, samples=2000, q_steps=5, rule=None,
-          hooks=(), refit_ess=0.05, refit_steps=100, refresh=None, refresh_every=None, priors=None, initial=None, seed=0,
-          seconds=None, progress=True, progress_every=5.0, out=None, checkpoint=None, checkpoint_every=25, resume=False,
-          chunk=20_000, label="pinvi learn"):
+          hooks=(), refit_ess=0.05, refit_steps=100, refresh=None, refresh_every=None, expectation="importance",
+          chains=128, hmc_steps=2, n_leapfrog=16, burn_in=50, rewhiten_every=25, q_moves=True, priors=None,
+          initial=None, seed=0, seconds=None, progress=True, progress_every=5.0, out=None, checkpoint=None,
+          checkpoint_every=25, resume=False, chunk=20_000, label="pinvi learn"):
     """Maximum-likelihood (MAP with `priors`) θ from demonstrations `data` (N, dim), alternating warm-started VI
     updates of the mixture q and Adam steps on θ (see the module docstring). Returns a `LearnResult`; the target's
     experts hold the learned θ, `result.model` the final q (a copy of the given one).
@@ -795,6 +1017,21 @@ def learn(target, data, parameters, q, *, iterations=200, lr=0.02, decay=0.1, sa
     priors: {name: NormalPrior | LogNormalPrior | DirichletPrior | any with log_prob_and_grad}; initial: θ₀
     {name: value} (default the experts' current values); seed, seconds (a wall-clock budget), progress,
     checkpoint, checkpoint_every, resume: as in the solver.
+
+    expectation: "importance" (E_p by self-normalised IS with `samples` draws of q, as above) or "hmc" (E_p
+    corrected by MCMC with q as initialiser and proposal: `chains` persistent chains started at draws of q and
+    moved `burn_in` HMC iterations at θ₀; then every iteration an independence Metropolis–Hastings move proposed by
+    q (q_moves; the jump between modes, with q's masses) and `hmc_steps` HMC transitions of `n_leapfrog` steps in
+    coordinates whitened by the covariance of q's draws, re-whitened from the chains' states every
+    `rewhiten_every` iterations, the step size following the acceptance; E_p[score] is the average over the
+    chains' states). In high dimension a VI fit under-covers p and its importance weights degenerate (learn-talos:
+    ESS 2–20 of 10⁵ draws, E_q[score] far from E_p), so IS puts q's bias into θ̂; the chains remove it (they
+    leave p(· | θ) invariant) at the price of the usual stochastic-approximation noise, which the decaying steps
+    damp but do not remove (learn-talos, 128 chains: θ̂ wanders by about one standard error before the decay).
+    `result.chains` holds the final states (draws of p(· | θ̂) for the standard errors). The history's log_z, ess
+    and objective then come from the `chains` proposals of q alone (a diagnostic of q: with degenerate weights
+    the objective is not the log-likelihood; use `held_out_log_likelihood`); q_accept is the share of independence
+    moves taken (learn-talos: 0 — there the chains are moved by HMC alone), accept HMC's.
     """
     parameters, X, priors = _prepare(target, data, parameters, initial, priors)
     iterations = _positive_int("iterations", iterations)
@@ -813,10 +1050,25 @@ def learn(target, data, parameters, q, *, iterations=200, lr=0.02, decay=0.1, sa
         if not callable(refresh):
             raise ValueError("refresh must be a callable (target, iteration) -> mixture")
         refresh_every = _positive_int("refresh_every", refresh_every)
-    estimator = _ImportanceEstimator(parameters, q.copy(), rule, hooks, samples, q_steps, float(refit_ess),
-                                     refit_steps, int(chunk), seed, refresh, refresh_every)
-    settings = {"samples": samples, "q_steps": q_steps, "refit_ess": refit_ess, "refit_steps": refit_steps,
-                "rule": rule.settings(), "refresh_every": refresh_every if refresh is not None else None}
+    settings = {"expectation": expectation, "q_steps": q_steps, "rule": rule.settings(),
+                "refresh_every": refresh_every if refresh is not None else None}
+    if expectation == "importance":
+        estimator = _ImportanceEstimator(parameters, q.copy(), rule, hooks, samples, q_steps, float(refit_ess),
+                                         refit_steps, int(chunk), seed, refresh, refresh_every)
+        settings.update(samples=samples, refit_ess=refit_ess, refit_steps=refit_steps)
+    elif expectation == "hmc":
+        chains = _positive_int("chains", chains)
+        if chains < 2:
+            raise ValueError(f"chains must be at least 2, got {chains}")
+        estimator = _ChainEstimator(parameters, q.copy(), rule, hooks, q_steps, chains,
+                                    _positive_int("hmc_steps", hmc_steps), _positive_int("n_leapfrog", n_leapfrog),
+                                    _positive_int("burn_in", burn_in, zero=True),
+                                    _positive_int("rewhiten_every", rewhiten_every, zero=True), bool(q_moves),
+                                    int(chunk), seed, refresh, refresh_every)
+        settings.update(chains=chains, hmc_steps=hmc_steps, n_leapfrog=n_leapfrog, burn_in=burn_in,
+                        rewhiten_every=rewhiten_every, q_moves=bool(q_moves))
+    else:
+        raise ValueError(f"expectation must be 'importance' or 'hmc', got {expectation!r}")
     return _optimise("pinvi", parameters, X, estimator, iterations=iterations, lr=lr, decay=decay, priors=priors,
                      seed=seed, seconds=seconds, progress=progress, progress_every=progress_every, out=out,
                      checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume, label=label,

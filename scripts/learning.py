@@ -15,8 +15,10 @@ draws) and their errors against the true masses, and the held-out log-likelihood
 (log C by importance sampling with 10⁵ draws, standard error given).
 
 learn-talos (the left-gripper mean and width and the balance margin unknown), from 50 and 200 demonstrations of a
-long HMC run at the true values: the same three methods; every learned parameter against the truth in standard
-errors (the asymptotic ones of the MLE, √diag(I⁻¹/n) with I = Cov_p[score] at θ̂); the held-out log-likelihood
+long HMC run at the true values: the same three methods (pinvi with expectation="hmc": persistent chains moved by q
+and HMC, since in 34-D the importance weights of q degenerate); every learned parameter against the truth in
+standard errors (the asymptotic ones of the MLE, √diag(I⁻¹/n) with I = Cov_p[score] at θ̂ from HMC draws of
+p(· | θ̂), `pinvi.learning.hmc_draws`; by IS with q for comparison); the held-out log-likelihood
 of 1000 further draws against Gaussian mixtures fitted directly to the same demonstrations by EM
 (`pinvi.inference.starts.weighted_em`; K ∈ {1, 2, 3, 5} × covariance regularisations, the best on the held-out
 set itself, which favours the baseline).
@@ -44,8 +46,8 @@ from pinvi import solve  # noqa: E402
 from pinvi.distributions import GaussianMixture  # noqa: E402
 from pinvi.files import read_npz, save_npz  # noqa: E402
 from pinvi.inference.starts import weighted_em  # noqa: E402
-from pinvi.learning import (Parameters, contrastive_divergence, held_out_log_likelihood, learn,  # noqa: E402
-                            standard_errors)
+from pinvi.learning import (Parameters, contrastive_divergence, held_out_log_likelihood, hmc_draws,  # noqa: E402
+                            learn, standard_errors)
 from pinvi.problems.benchmarks import end_effector  # noqa: E402
 from pinvi.problems.learning import (MODE_RADIUS, goal_masses, learn_planar, learn_talos, match_goals,  # noqa: E402
                                      planar_demonstrations, talos_demonstrations)
@@ -57,8 +59,10 @@ FULL = dict(
     planar_q={}, talos_q={}, planar_truth_q=dict(components=256, evaluations=1_000_000),
     planar_learn=dict(iterations=200, lr={"goal.means": 0.01, "goal.weights": 0.02, "goal.std": 0.02}, samples=2000,
                       q_steps=2, refit_steps=30, refit_ess=0.05, refresh_every=60),
-    talos_learn=dict(iterations=150, lr={"gripper.mean": 0.005, "gripper.std": 0.03, "balance.std": 0.03},
-                     samples=2000, q_steps=3, refit_steps=50, refit_ess=0.02),
+    talos_learn=dict(iterations=400, lr={"gripper.mean": 0.005, "gripper.std": 0.03, "balance.std": 0.03},
+                     q_steps=3, expectation="hmc", chains=256, hmc_steps=2, n_leapfrog=16, burn_in=50,
+                     rewhiten_every=25),
+    talos_se=dict(chains=128, draws=300, warmup=100, n_leapfrog=16, metric=10_000),
     cd=dict(k=1, n_leapfrog=5, tune=200), hmc=dict(chains=32, n_leapfrog=16, warmup=500, pilot=1000, draws=4000),
     gmm_components=[1, 2, 3, 5], gmm_reg=[1e-4, 1e-3, 1e-2, 3e-2, 1e-1])
 QUICK = dict(
@@ -68,7 +72,9 @@ QUICK = dict(
     talos_q=dict(components=8, steps=30),
     planar_learn=dict(iterations=30, lr=0.05, samples=1000, q_steps=2, refit_steps=20, refit_ess=0.05,
                       refresh_every=20),
-    talos_learn=dict(iterations=10, lr=0.05, samples=300, q_steps=1, refit_steps=5, refit_ess=0.01),
+    talos_learn=dict(iterations=10, lr=0.05, q_steps=1, expectation="hmc", chains=8, hmc_steps=1, n_leapfrog=4,
+                     burn_in=5, rewhiten_every=5),
+    talos_se=dict(chains=8, draws=20, warmup=10, n_leapfrog=4, metric=500),
     cd=dict(k=1, n_leapfrog=5, tune=60), hmc=dict(chains=8, n_leapfrog=8, warmup=40, pilot=20, draws=40, extend=0, thin=1),
     gmm_components=[1, 2], gmm_reg=[1e-3, 1e-2])
 
@@ -175,9 +181,9 @@ def run_method(method, problem, X, theta0, cfg, learn_cfg, seed, verbose, out, t
         def refresh(t, it):
             qf, rf = fit(problem, seed, cfg["q"], f"{tag} refresh at iteration {it}", verbose)
             return qf, rf.evaluations
-        res = learn(target, X, params, q0, rule=problem.recipe.rule, samples=learn_cfg["samples"], q_steps=learn_cfg["q_steps"],
-                    refit_steps=learn_cfg["refit_steps"], refit_ess=learn_cfg["refit_ess"],
-                    refresh=refresh if every else None, refresh_every=every, **common)
+        options = {k: v for k, v in learn_cfg.items() if k not in ("iterations", "lr", "refresh_every")}
+        res = learn(target, X, params, q0, rule=problem.recipe.rule, refresh=refresh if every else None,
+                    refresh_every=every, **options, **common)
         res.evaluations += r0.evaluations
     else:
         res = contrastive_divergence(target, X, params, k=cfg["cd"]["k"], persistent=method == "pcd",
@@ -186,7 +192,9 @@ def run_method(method, problem, X, theta0, cfg, learn_cfg, seed, verbose, out, t
     h = res.history
     log(f"{tag}: {res.iterations} iterations in {res.seconds:.1f} s, {res.evaluations} evaluations"
         + (f", final ESS {h['ess'][-1]:.0f} of {learn_cfg['samples']}, refits {h['refits'][-1]:.0f}"
-           if method == "pinvi" else f", acceptance {np.nanmean(h['accept']):.2f}")
+           if method == "pinvi" and res.chains is None else
+           f", HMC acceptance {np.nanmean(h['accept']):.2f}"
+           + (f", q-move acceptance {np.nanmean(h['q_accept']):.3f}" if res.chains is not None else ""))
         + (f" ({res.stopped})" if res.stopped else ""))
     res.save_history(out / f"history_{tag}.csv")
     res.save(out / f"learned_{tag}.npz", metadata={"seed": seed, "n_data": len(X)})
@@ -275,6 +283,26 @@ def direct_mixture(X, X_test, components, regs, seed):
     return best
 
 
+def _nanmean(v):
+    v = np.asarray(v, float)
+    return float(np.mean(v[np.isfinite(v)])) if np.any(np.isfinite(v)) else float("nan")
+
+
+def talos_standard_errors(problem, params, q_hat, res, n, cfg):
+    """The asymptotic SE of θ̂ from HMC draws of p(· | θ̂) (`pinvi.learning.hmc_draws`: chains started at the learned
+    chains, or at draws of q_hat for a method without them, whitened by q_hat's draws), and, for comparison, by IS
+    with q_hat (biased where q_hat under-covers p). Returns (se, its ESS, se by IS, {accept, seconds})."""
+    sc = cfg["talos_se"]
+    rng = np.random.default_rng([cfg["seed"], 22])
+    x0 = res.chains if res.chains is not None else q_hat.sample(sc["chains"], rng)
+    t = time.perf_counter()
+    draws, hres = hmc_draws(problem.target, x0, sc["draws"], n_warmup=sc["warmup"],
+                            metric=q_hat.sample(sc["metric"], rng), n_leapfrog=sc["n_leapfrog"], seed=[cfg["seed"], 24])
+    se, ess_se = standard_errors(params, n_data=n, draws=draws)
+    se_is, _ = standard_errors(params, q_hat, n, n=cfg["n_is"] // 5, rng=np.random.default_rng([cfg["seed"], 22]))
+    return se, ess_se, se_is, {"accept": float(np.mean(hres.accept_stat)), "seconds": time.perf_counter() - t}
+
+
 def talos_study(cfg, methods, out, verbose):
     problem = learn_talos()
     target = problem.target
@@ -306,20 +334,24 @@ def talos_study(cfg, methods, out, verbose):
                              cfg["seed"], verbose, out, tag)
             est = params.flat(res.values)
             q_hat, _ = fit(problem, cfg["seed"], cfg["talos_q"], f"{tag} θ̂", verbose)
-            se, ess_se = standard_errors(params, q_hat, n, n=cfg["n_is"] // 5,
-                                         rng=np.random.default_rng([cfg["seed"], 22]))
+            se, ess_se, se_is, hmc_rep = talos_standard_errors(problem, params, q_hat, res, n, cfg)
             ll = held_out_log_likelihood(target, X_test, q_hat, n=cfg["n_is"],
                                          rng=np.random.default_rng([cfg["seed"], 23]))
             z = np.abs(est - true_flat) / se
+            z_is = np.abs(est - true_flat) / se_is
             row = {"problem": "learn-talos", "method": method if method == "pinvi" else
                    (f"cd-{cfg['cd']['k']}" if method == "cd" else "pcd"), "n": n, **dict(zip(cols, est)),
                    **{f"se {c}": s for c, s in zip(cols, se)}, **{f"z {c}": v for c, v in zip(cols, z)},
                    "max_z": float(np.max(z)), "within_2se": bool(np.all(z <= 2)),
                    "heldout_ll": ll["mean"], "heldout_ll_se": ll["log_z_stderr"], "ess": ll["ess"],
-                   "se_ess": ess_se, "iterations": res.iterations, "evaluations": res.evaluations,
+                   "se_ess": ess_se, "se_hmc_accept": hmc_rep["accept"], "se_seconds": hmc_rep["seconds"],
+                   **{f"se_is {c}": v for c, v in zip(cols, se_is)}, "max_z_is_se": float(np.max(z_is)),
+                   "q_accept": _nanmean(res.history["q_accept"]), "hmc_accept": _nanmean(res.history["accept"]),
+                   "iterations": res.iterations, "evaluations": res.evaluations,
                    "seconds": res.seconds, "status": res.status}
             rows.append(row)
-            log(f"{tag}: θ̂ {np.round(est, 4)} (truth {np.round(true_flat, 4)}), |θ̂ − θ|/SE {np.round(z, 2)}, "
+            log(f"{tag}: θ̂ {np.round(est, 4)} (truth {np.round(true_flat, 4)}), |θ̂ − θ|/SE {np.round(z, 2)} "
+                f"(SE by IS: {np.round(z_is, 2)}), "
                 f"held-out log-lik {ll['mean']:.2f} ± {ll['log_z_stderr']:.2f} (truth {ll_true['mean']:.2f}, direct "
                 f"mixture {gm['heldout_ll']:.2f})")
     params.set(truth)
@@ -394,11 +426,11 @@ def main(argv=None):
         rows, data, ll_true = talos_study(cfg, args.methods, out, args.verbose)
         rows_all += rows
         cols = ["method", "n"] + [k for k in rows[0] if k.startswith("θ:")]
-        cols += ["max_z", "within_2se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
+        cols += ["max_z", "within_2se", "max_z_is_se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
         allcols = list(dict.fromkeys(k for r in rows for k in r))
         C.write_table(out, "talos", rows, allcols, "learn-talos: gripper target and balance margin from HMC demonstrations",
-                      notes=talos_notes(data))
-        summary += ["## learn-talos", "", C.markdown_table(rows, cols), "", *[f"- {n}" for n in talos_notes(data)], ""]
+                      notes=talos_notes(data, cfg))
+        summary += ["## learn-talos", "", C.markdown_table(rows, cols), "", *[f"- {n}" for n in talos_notes(data, cfg)], ""]
         results["talos"] = rows
         results["talos_data"] = {k: np.asarray(v).tolist() for k, v in data.items() if k not in ("X", "settings")}
     for name, key in (("planar", "learn-planar"), ("talos", "learn-talos")):       # a problem not run now: its last tables
@@ -430,12 +462,20 @@ def planar_notes(data, cfg):
             "the held-out set is the same for every row)."]
 
 
-def talos_notes(data):
+def talos_notes(data, cfg):
+    learn, se = cfg["talos_learn"], cfg["talos_se"]
     return [f"Demonstrations: HMC at the true θ in whitened coordinates, {int(data['chains'])} chains × "
             f"{int(data['draws_per_chain'])} draws, R̂ {float(data['max_rhat']):.4f}, min ESS "
             f"{float(data['min_ess']):.0f}, thinned by {int(data['thin'])}, {int(data['evaluations'])} evaluations.",
-            "SE: the asymptotic standard error of the MLE at θ̂, √diag(I⁻¹/n), I = Cov_p[∂ log p̃/∂θ] by importance "
-            "sampling with a mixture fitted to p̃(· | θ̂); z = |θ̂ − θ|/SE.",
+            "pinvi: `learn(..., expectation=\"hmc\")`: persistent chains (" + f"{learn['chains']}" + ") started at "
+            "draws of q, each iteration an independence move proposed by q and " + f"{learn['hmc_steps']}" + " HMC "
+            "transitions in q-whitened coordinates, E_p[score] the average over the chains' states (IS with q, the "
+            "earlier estimator, carried q's under-coverage of p into θ̂: gripper std 0.0176 at n = 200, z 7.1).",
+            "SE: the asymptotic standard error of the MLE at θ̂, √diag(I⁻¹/n), I = Cov_p[∂ log p̃/∂θ] from HMC draws "
+            f"of p(· | θ̂) (`hmc_draws`: the {learn['chains']} learned chains continued, {se['warmup']} warm-up "
+            f"and {se['draws']} draws each, whitened by {se['metric']} draws of a mixture fitted to p̃(· | θ̂); its "
+            "ESS se_ess); z = |θ̂ − θ|/SE. For comparison se_is/max_z_is_se: I by importance sampling with that "
+            "mixture (biased where it under-covers p).",
             "Direct mixture: Gaussian mixtures fitted by EM to the same demonstrations on the 34-D chart, the best of "
             "K × regularisation on the held-out set itself."]
 

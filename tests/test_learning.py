@@ -20,9 +20,10 @@ from pinvi.distributions import GaussianMixture
 from pinvi.experts import Gaussian
 from pinvi.experts.mixture import GaussianMixtureExpert
 from pinvi.files import FileFormatError
-from pinvi.learning import (DirichletPrior, LogNormalPrior, NormalPrior, Parameters, check_data,
-                            contrastive_divergence, expected_scores, held_out_log_likelihood, learn, load_learned,
-                            log_normaliser, save_learned, standard_errors, theta_gradient)
+from pinvi.learning import (DirichletPrior, LogNormalPrior, NormalPrior, Parameters, Whitened, check_data,
+                            contrastive_divergence, expected_scores, held_out_log_likelihood, hmc_draws, learn,
+                            load_learned, log_normaliser, save_learned, score_covariance, standard_errors,
+                            theta_gradient, whitening)
 from pinvi.target import Target, Term
 from pinvi.transformations.frames import FramePosition
 from pinvi.transformations.joints import JointCoordinates
@@ -331,6 +332,115 @@ def test_normaliser_and_standard_errors_on_the_grid_problem(data):
     np.testing.assert_allclose(se, exact_se, rtol=0.1)
 
 
+# ------------------------------------------------------------------------------------------ expectation="hmc"
+HMC_KW = dict(expectation="hmc", chains=32, hmc_steps=2, n_leapfrog=8, burn_in=20, rewhiten_every=10)
+
+
+def test_learn_with_chains_recovers_the_mle_with_a_stale_q(data):
+    """q fitted once at θ₀ (width 0.5, twice the MLE's) and never updated (q_steps 0): the chains (independence
+    moves proposed by q, HMC in q-whitened coordinates) leave p(· | θ) invariant and find the exact MLE."""
+    target = small_target(START)
+    params = Parameters(target, SPEC)
+    mle = exact_mle(small_target(START), Parameters(small_target(START), SPEC), data, params.free())
+    q = fit_q(target)
+    res = learn(target, data, params, q, iterations=150, lr=0.05, q_steps=0, seed=0, progress=False,
+                **{**HMC_KW, "chains": 64})
+    assert res.status == "completed" and res.iterations == 150
+    th = res.values
+    assert np.max(np.abs(th["ee.means"] - mle["ee.means"])) < 0.03
+    assert np.max(np.abs(th["ee.weights"] - mle["ee.weights"])) < 0.03
+    assert abs(float(th["ee.std"]) - float(mle["ee.std"])) < 0.01
+    h = res.history
+    assert 0.5 < np.mean(h["accept"]) <= 1.0                       # HMC acceptance near the goal 0.8
+    assert 0.0 < np.mean(h["q_accept"]) < 1.0                      # q's independence moves are taken, not always
+    assert res.chains.shape == (64, 2) and np.all(np.isfinite(res.chains))
+    assert res.settings["expectation"] == "hmc" and res.settings["chains"] == 64
+
+
+def test_chains_resume_bit_identically(data, tmp_path):
+    q = fit_q(small_target(START))
+    for every in (4, 1):        # stopped after iteration 1: a part-filled re-whitening buffer, or just re-whitened
+        kw = dict(iterations=12, lr=0.05, q_steps=1, seed=4, progress=False,
+                  **{**HMC_KW, "chains": 8, "burn_in": 5, "rewhiten_every": every})
+        full = learn(small_target(START), data[:100], SPEC, q, **kw)
+        ck = tmp_path / f"ck{every}.npz"
+        part = learn(small_target(START), data[:100], SPEC, q, checkpoint=ck, seconds=1e-9, **kw)
+        assert part.status == "time budget" and part.iterations == 1
+        rest = learn(small_target(START), data[:100], SPEC, q, checkpoint=ck, resume=True, **kw)
+        assert rest.iterations == 12
+        for k in full.values:
+            np.testing.assert_array_equal(rest.values[k], full.values[k])
+        np.testing.assert_array_equal(rest.chains, full.chains)
+        np.testing.assert_array_equal(rest.history["q_accept"], full.history["q_accept"])
+    with pytest.raises(FileFormatError, match="another run"):
+        learn(small_target(START), data[:100], SPEC, q, checkpoint=ck, resume=True, **{**kw, "chains": 9})
+
+
+def test_chains_bad_input_gets_clear_errors(data):
+    t = small_target()
+    q = GaussianMixture(np.zeros((1, 2)), chol=np.eye(2)[None])
+    with pytest.raises(ValueError, match="expectation must be 'importance' or 'hmc', got 'mcmc'"):
+        learn(t, data[:10], SPEC, q, expectation="mcmc")
+    with pytest.raises(ValueError, match="chains must be at least 2, got 1"):
+        learn(t, data[:10], SPEC, q, expectation="hmc", chains=1)
+    with pytest.raises(ValueError, match="chains must be a positive integer"):
+        learn(t, data[:10], SPEC, q, expectation="hmc", chains=2.5)
+    for key in ("hmc_steps", "n_leapfrog"):
+        with pytest.raises(ValueError, match=f"{key} must be a positive integer, got 0"):
+            learn(t, data[:10], SPEC, q, expectation="hmc", **{key: 0})
+    for key in ("burn_in", "rewhiten_every"):
+        with pytest.raises(ValueError, match=f"{key} must be a non-negative integer, got -1"):
+            learn(t, data[:10], SPEC, q, expectation="hmc", **{key: -1})
+    params = Parameters(t, {"ee.std": "positive"})
+    with pytest.raises(ValueError, match="give q .* or draws"):
+        score_covariance(params)
+    with pytest.raises(ValueError, match="n_data must be the number of demonstrations"):
+        standard_errors(params, q)
+    with pytest.raises(ValueError, match=r"draws must have shape \(N, 2\)"):
+        standard_errors(params, n_data=10, draws=np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="at least two configurations"):
+        whitening(t, data[:1])
+    with pytest.raises(ValueError, match="mean and chol must have shapes"):
+        Whitened(t, np.zeros(3), np.eye(2))
+
+
+def test_whitened_target_gradient_against_finite_differences(data):
+    t = small_target()
+    W = whitening(t, data[:50])
+    Z = W.to_z(data[50:55])
+    np.testing.assert_allclose(W.to_x(Z), data[50:55], atol=1e-12)
+    lp, g = W.log_prob_and_grad(Z)
+    np.testing.assert_allclose(lp, t.log_prob(data[50:55]), rtol=1e-12)
+    for n in range(len(Z)):
+        assert_close_rel(g[n], central_jacobian(lambda z: W.log_prob_and_grad(z[None])[0][0], Z[n]), 1e-6, 1e-9, "dz")
+
+
+def test_standard_errors_from_draws_match_the_exact_fisher_information(data):
+    t = small_target()
+    params = Parameters(t, {"ee.std": "positive", "ee.means": "real"})
+    grid = params.cache(POINTS)
+    w = np.exp(grid.log_prob() - logsumexp(grid.log_prob()))
+    s = grid.scores()["ee.std"]
+    F = np.concatenate([s[:, None], grid.scores()["ee.means"].reshape(len(s), -1)], axis=1)
+    mu = w @ F
+    exact_se = np.sqrt(np.diag(np.linalg.inv((F - mu).T @ ((F - mu) * w[:, None]))) / 400)
+    # exact draws (independent: ESS = N): the SE's relative error ~ 1/√(2N) per entry
+    se, e = standard_errors(params, n_data=400, draws=exact_draws(t, 20_000, seed=11))
+    assert e == 20_000
+    np.testing.assert_allclose(se, exact_se, rtol=0.05)
+    # HMC draws (chains (C, N, dim): the ESS from the chains). HMC does not cross between the modes (the two goals):
+    # the chains keep the mode shares of their starts, so they start at draws of p (here exact ones; in the study
+    # the learned chains, which q's independence moves keep at p's shares)
+    draws, res = hmc_draws(t, exact_draws(t, 128, seed=13), n_draws=150, n_warmup=100, n_leapfrog=8, seed=1)
+    assert draws.shape == (128, 150, 2) and 0.5 < np.mean(res.accept_stat) <= 1.0
+    se_h, e_h = standard_errors(params, n_data=400, draws=draws)
+    assert 500 < e_h < 3 * 128 * 150
+    np.testing.assert_allclose(se_h, exact_se, rtol=0.15)
+    # the covariance is that of the draws: wrong draws (those of another θ) give another SE
+    other = exact_draws(small_target(START), 20_000, seed=12)
+    assert np.max(np.abs(standard_errors(params, n_data=400, draws=other)[0] / exact_se - 1)) > 0.2
+
+
 # ------------------------------------------------------------------------------------------ the study script
 def _script():
     spec = importlib.util.spec_from_file_location("learning_script", SCRIPT)
@@ -356,5 +466,10 @@ def test_learning_script_quick_mode(tmp_path):
     assert planar["pinvi"]["w0"] > 0.40 > max(planar["cd-1"]["w0"], planar["pcd"]["w0"])
     talos = [r for r in rows if r["problem"] == "learn-talos"]
     assert {r["method"] for r in talos} >= {"truth", "direct mixture (EM)", "pinvi"}
+    # learn-talos's pinvi runs with the chains (expectation="hmc"), its SE from HMC draws of p(· | θ̂)
+    pv = next(r for r in talos if r["method"] == "pinvi")
+    assert 0.3 < pv["hmc_accept"] <= 1.0 and pv["se_ess"] > 0 and 0.3 < pv["se_hmc_accept"] <= 1.0
+    se = [v for k, v in pv.items() if k.startswith("se θ:")]
+    assert len(se) == 5 and np.all(np.isfinite(se)) and np.all(np.array(se) > 0)
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["planar"][0]["method"] == "truth" and "talos_data" in data

@@ -28,6 +28,7 @@ from pinvi.inference.recipes import ClimbedStart, Recipe
 from pinvi.inference.recipes import SeededStart
 from pinvi.inference.rules import IBLR, WhitenedAdam
 from pinvi.inference.starts import weighted_em
+from pinvi.learning import whitening
 from pinvi.problems.base import Problem, radius
 from pinvi.problems.benchmarks import PLANAR4_PRIOR_STD, TALOS_GRIPPER, TALOS_START, end_effector, talos34_terms, talos_box
 from pinvi.robot import load_robot
@@ -226,33 +227,6 @@ def learn_talos():
                    recipe=learn_talos_recipe())
 
 
-class _Whitened:
-    """p̃ in whitened coordinates z, x = m + L z (a dense metric for HMC, whose mass matrix is diagonal):
-    log p̃_z(z) = log p̃(m + L z), ∇_z = Lᵀ ∇_x (a linear map: no Jacobian term)."""
-
-    exact_gradient = True
-
-    def __init__(self, target, mean, chol):
-        self.target, self.mean, self.chol = target, mean, chol
-        self.dim = int(target.dim)
-        self.name = getattr(target, "name", "target") + " (whitened)"
-
-    def to_x(self, Z):
-        return self.mean + Z @ self.chol.T
-
-    def to_z(self, X):
-        return np.linalg.solve(self.chol, (np.asarray(X, float) - self.mean).T).T
-
-    def log_prob_and_grad(self, Z):
-        lp, g = self.target.log_prob_and_grad(self.to_x(Z))
-        return lp, g @ self.chol
-
-
-def _whitening(target, X):
-    C = np.cov(np.asarray(X, float).T)
-    return _Whitened(target, X.mean(axis=0), np.linalg.cholesky(C + 1e-10 * np.trace(C) / len(C) * np.eye(len(C))))
-
-
 def talos_demonstrations(problem, n, q, seed=0, chains=32, n_leapfrog=16, warmup=500, draws=4000, pilot=1000,
                          max_rhat=1.01, extend=3, thin=None):
     """n draws of learn-talos's p at the experts' current θ from a long HMC run (`pinvi.evaluation.hmc`).
@@ -268,14 +242,14 @@ def talos_demonstrations(problem, n, q, seed=0, chains=32, n_leapfrog=16, warmup
     dict: max_rhat, min_ess, thin, kept, evaluations, seconds, acceptance, step_size, rhat_ok)."""
     rng = np.random.default_rng([int(seed), 202])
     target = problem.target
-    W = _whitening(target, q.sample(10_000, rng))
+    W = whitening(target, q.sample(10_000, rng))
     x0 = q.sample(chains, rng)
     res = HMC(W, n_chains=chains, n_leapfrog=n_leapfrog, step_size=0.1, seed=[int(seed), 203]).run(
         W.to_z(x0), n_draws=pilot, n_warmup=warmup)
     evaluations, seconds = res.evaluations, res.seconds
     pilot_x = W.to_x(res.samples.reshape(-1, target.dim))
     last = W.to_x(res.samples[:, -1])
-    W = _whitening(target, pilot_x)
+    W = whitening(target, pilot_x)
     res = HMC(W, n_chains=chains, n_leapfrog=n_leapfrog, step_size=float(np.mean(res.step_size)),
               seed=[int(seed), 204]).run(W.to_z(last), n_draws=draws, n_warmup=warmup)
     evaluations += res.evaluations

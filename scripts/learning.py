@@ -49,19 +49,16 @@ from pinvi.inference.starts import weighted_em  # noqa: E402
 from pinvi.learning import (Parameters, contrastive_divergence, held_out_log_likelihood, hmc_draws,  # noqa: E402
                             learn, standard_errors)
 from pinvi.problems.benchmarks import end_effector  # noqa: E402
-from pinvi.problems.learning import (MODE_RADIUS, goal_masses, learn_planar, learn_talos, match_goals,  # noqa: E402
-                                     planar_demonstrations, talos_demonstrations)
+from pinvi.problems.learning import (LEARN_PLANAR_SETTINGS, LEARN_TALOS_SETTINGS, MODE_RADIUS,  # noqa: E402
+                                     goal_masses, learn_planar, learn_talos, match_goals, planar_demonstrations,
+                                     talos_demonstrations)
 
 PROBLEMS = ("learn-planar", "learn-talos")
 METHODS = ("pinvi", "cd", "pcd")
 FULL = dict(
     seed=0, planar_sizes=[50, 200, 1000], talos_sizes=[50, 200], held_out=1000, pool=1_000_000, n_is=100_000,
     planar_q={}, talos_q={}, planar_truth_q=dict(components=256, evaluations=1_000_000),
-    planar_learn=dict(iterations=200, lr={"goal.means": 0.01, "goal.weights": 0.02, "goal.std": 0.02}, samples=2000,
-                      q_steps=2, refit_steps=30, refit_ess=0.05, refresh_every=60),
-    talos_learn=dict(iterations=400, lr={"gripper.mean": 0.005, "gripper.std": 0.03, "balance.std": 0.03},
-                     q_steps=3, expectation="hmc", chains=256, hmc_steps=2, n_leapfrog=16, burn_in=50,
-                     rewhiten_every=25),
+    planar_learn=LEARN_PLANAR_SETTINGS, talos_learn=LEARN_TALOS_SETTINGS,     # the problems' own (info["learning"])
     talos_se=dict(chains=128, draws=300, warmup=100, n_leapfrog=16, metric=10_000),
     cd=dict(k=1, n_leapfrog=5, tune=200), hmc=dict(chains=32, n_leapfrog=16, warmup=500, pilot=1000, draws=4000),
     gmm_components=[1, 2, 3, 5], gmm_reg=[1e-4, 1e-3, 1e-2, 3e-2, 1e-1])

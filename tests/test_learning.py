@@ -473,3 +473,22 @@ def test_learning_script_quick_mode(tmp_path):
     assert len(se) == 5 and np.all(np.isfinite(se)) and np.all(np.array(se) > 0)
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["planar"][0]["method"] == "truth" and "talos_data" in data
+
+
+def test_the_study_uses_the_problems_learning_settings():
+    """scripts/learning.py holds a study, not a recipe: its full-size learn settings are the problems' own."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+    from pinvi.problems import make_problem
+    scripts = Path(__file__).resolve().parents[1] / "scripts"
+    sys.path.insert(0, str(scripts))
+    try:
+        spec = importlib.util.spec_from_file_location("learning_study", scripts / "learning.py")
+        study = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(study)
+    finally:
+        sys.path.remove(str(scripts))
+    assert study.FULL["planar_learn"] == make_problem("learn-planar").info["learning"]
+    assert study.FULL["talos_learn"] == make_problem("learn-talos").info["learning"]
+    assert make_problem("learn-talos").info["learning"]["expectation"] == "hmc"

@@ -12,10 +12,13 @@
   (`talos_demonstrations`: R̂ ≤ 1.01 checked, the chains thinned to about one draw per effective sample).
 
 Each builder returns a `Problem` whose recipe fits q to p̃(· | θ) at the experts' current θ, with
-`info["truth"]` (the true θ), `info["parameters"]` ({name: constraint}) and `info["initial"]` (a function
-(problem, X) → θ₀ from the demonstrations: where learning starts).
+`info["truth"]` (the true θ), `info["parameters"]` ({name: constraint}), `info["initial"]` (a function
+(problem, X) → θ₀ from the demonstrations: where learning starts) and `info["learning"]`, the tested settings of
+`pinvi.learning.learn` for it (iterations, step sizes, the estimator of E_p and its options; `learn(target, X,
+parameters, q, **info["learning"])` minus "refresh_every" for learn-planar, which needs a refresh function).
 """
 
+import copy
 import itertools
 
 import numpy as np
@@ -36,7 +39,7 @@ from pinvi.target import Target, Term
 from pinvi.transformations.frames import FramePosition
 from pinvi.transformations.joints import JointCoordinates
 
-__all__ = ["LEARNING", "learn_planar", "learn_talos", "PLANAR_ANGLES", "PLANAR_GOALS", "PLANAR_WEIGHTS", "PLANAR_STD",
+__all__ = ["LEARNING", "LEARN_PLANAR_SETTINGS", "LEARN_TALOS_SETTINGS", "learn_planar", "learn_talos", "PLANAR_ANGLES", "PLANAR_GOALS", "PLANAR_WEIGHTS", "PLANAR_STD",
            "MODE_RADIUS", "TALOS_GRIPPER_STD", "TALOS_BALANCE_STD", "goal_masses", "match_goals",
            "planar_demonstrations", "talos_demonstrations", "planar_initial", "talos_initial"]
 
@@ -76,6 +79,15 @@ def planar_initial(problem, X):
     return {"goal.means": mu, "goal.weights": np.full(J, 1.0 / J), "goal.std": np.array(PLANAR_INITIAL_STD)}
 
 
+# the tested settings of `pinvi.learning.learn` per problem (info["learning"])
+LEARN_PLANAR_SETTINGS = dict(iterations=200, lr={"goal.means": 0.01, "goal.weights": 0.02, "goal.std": 0.02},
+                             samples=2000, q_steps=2, refit_steps=30, refit_ess=0.05, refresh_every=60)
+# in 34-D q's importance weights degenerate (ESS ≈ 20 of 10⁵): E_p from q-started persistent HMC chains
+LEARN_TALOS_SETTINGS = dict(iterations=400, lr={"gripper.mean": 0.005, "gripper.std": 0.03, "balance.std": 0.03},
+                            q_steps=3, expectation="hmc", chains=256, hmc_steps=2, n_leapfrog=16, burn_in=50,
+                            rewhiten_every=25)
+
+
 def learn_planar():
     r = load_robot("planar10")
     goal = GaussianMixtureExpert(PLANAR_GOALS, PLANAR_WEIGHTS, PLANAR_STD)
@@ -91,7 +103,8 @@ def learn_planar():
     return Problem("learn-planar", r, target, -np.pi * np.ones(10), np.pi * np.ones(10), {"goal": goal_ok},
                    "planar4's arm and prior, three goals with unknown positions, masses and width (learning)",
                    {"truth": truth, "parameters": {"goal.means": "real", "goal.weights": "simplex", "goal.std": "positive"},
-                    "initial": planar_initial, "mode_radius": MODE_RADIUS, "end_effector": end_effector},
+                    "initial": planar_initial, "mode_radius": MODE_RADIUS, "end_effector": end_effector,
+                    "learning": copy.deepcopy(LEARN_PLANAR_SETTINGS)},
                    recipe=learn_planar_recipe())
 
 
@@ -223,7 +236,8 @@ def learn_talos():
                    "talos34 with the left-gripper mean and width and the balance margin unknown (learning)",
                    {"truth": truth, "parameters": {"gripper.mean": "real", "gripper.std": "positive",
                                                    "balance.std": "positive"},
-                    "initial": talos_initial, "right_arm": [r.tangent_index(f"arm_right_{i}_joint") for i in range(1, 8)]},
+                    "initial": talos_initial, "right_arm": [r.tangent_index(f"arm_right_{i}_joint") for i in range(1, 8)],
+                    "learning": copy.deepcopy(LEARN_TALOS_SETTINGS)},
                    recipe=learn_talos_recipe())
 
 

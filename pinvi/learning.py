@@ -373,16 +373,20 @@ def expected_scores(scores, log_w):
     return {k: np.tensordot(w, s, axes=(0, 0)) for k, s in scores.items()}, float(1.0 / np.sum(w**2))
 
 
-def _lw_and_scores(parameters, q, X, chunk):
-    lps, lqs, S = [], [], []
+def _chunked_scores(parameters, X, chunk):
+    """(log p̃ (N,), {name: score (N, ...)}) of `parameters.scores` over X in chunks of `chunk` rows."""
+    lps, S = [], []
     for s in range(0, len(X), chunk):
         lp, sc = parameters.scores(X[s:s + chunk])
         lps.append(lp)
-        lqs.append(q.log_prob(X[s:s + chunk]))
         S.append(sc)
-    lw = np.concatenate(lps) - np.concatenate(lqs)
-    scores = {k: np.concatenate([s[k] for s in S]) for k in S[0]}
-    return lw, scores
+    return np.concatenate(lps), {k: np.concatenate([s[k] for s in S]) for k in S[0]}
+
+
+def _lw_and_scores(parameters, q, X, chunk):
+    lp, scores = _chunked_scores(parameters, X, chunk)
+    lq = np.concatenate([q.log_prob(X[s:s + chunk]) for s in range(0, len(X), chunk)])
+    return lp - lq, scores
 
 
 @dataclass
@@ -433,12 +437,7 @@ def score_covariance(parameters, q=None, n=20_000, rng=None, free=False, chunk=2
     if draws is not None:
         D = np.asarray(draws, float)
         X = check_data("draws", D.reshape(-1, D.shape[-1]) if D.ndim == 3 else D, int(parameters.target.dim))
-        S = {}
-        for s in range(0, len(X), chunk):
-            for k, v in parameters.scores(X[s:s + chunk])[1].items():
-                S.setdefault(k, []).append(v)
-        S = {k: np.concatenate(v) for k, v in S.items()}
-        lw = np.zeros(len(X))
+        S = _chunked_scores(parameters, X, chunk)[1]
     else:
         if q is None:
             raise ValueError("give q (an importance sampler) or draws (configurations drawn from p)")
@@ -449,14 +448,12 @@ def score_covariance(parameters, q=None, n=20_000, rng=None, free=False, chunk=2
     if free:
         S = parameters.free_grad({k: np.broadcast_to(v, (N,) + v.shape) for k, v in parameters.values().items()}, S)
     F = np.concatenate([S[k].reshape(N, -1) for k in parameters.names], axis=1)
+    if draws is not None:                                 # plain draws of p: their covariance
+        C = np.atleast_2d(np.cov(F.T))
+        return C, float(np.min(chain_ess(F.reshape(D.shape[0], D.shape[1], -1)))) if D.ndim == 3 else float(N)
     w = np.exp(lw - logsumexp(lw))
     mu = w @ F
-    C = (F - mu).T @ ((F - mu) * w[:, None])
-    if draws is None:
-        return C, float(1.0 / np.sum(w**2))
-    if D.ndim == 3:
-        return C * N / (N - 1), float(np.min(chain_ess(F.reshape(D.shape[0], D.shape[1], -1))))
-    return C * N / (N - 1), float(N)
+    return (F - mu).T @ ((F - mu) * w[:, None]), float(1.0 / np.sum(w**2))
 
 
 def standard_errors(parameters, q=None, n_data=None, n=20_000, rng=None, draws=None):
@@ -714,11 +711,7 @@ class _ChainEstimator(_QEstimator):
         evaluations += res.evaluations
         states = self.white.to_x(res.samples.reshape(-1, self.white.dim))
         self.X = states.reshape(res.samples.shape)[:, -1].copy()
-        S = {}
-        for s in range(0, len(states), self.chunk):
-            for k, v in self.parameters.scores(states[s:s + self.chunk])[1].items():
-                S.setdefault(k, []).append(v)
-        E = {k: np.concatenate(v).mean(axis=0) for k, v in S.items()}
+        E = {k: v.mean(axis=0) for k, v in _chunked_scores(self.parameters, states, self.chunk)[1].items()}
         if self.rewhiten_every:
             self.buffer.append(states)
             if len(self.buffer) >= self.rewhiten_every:

@@ -65,7 +65,8 @@ def add_parsers(sub, with_help=False):
                "time budget ending the fit included), 2 bad arguments or files, 3 the fit stopped on a non-finite "
                "number (results up to the last good step written), 130 interrupted (rerun with --resume).")
     f = sub.add_parser("fit", help="fit a problem (or a robot spec file) with its recipe; write model, metrics, "
-                       "history, figure (line2d about 12 s, the conditional Talos problems about 2 min: see `pinvi problems`)",
+                       f"history, figure (line2d {cost('line2d')}, the conditional Talos problems {cost('talos34c')}: see "
+                       "`pinvi problems`)",
                        description="Fit PROBLEM with its tested recipe (start, update rule, schedule, budget); every "
                        "option overrides one setting of the recipe. PROBLEM may also be a robot spec file (a robot "
                        "and its experts, e.g. robots/g1.json: see pinvi.problems.spec), fitted with an automatic "

@@ -15,8 +15,9 @@ from pinvi.commands.common import (UsageError, json_default, positive_float, pos
 
 # measured wall-clock seconds of the whole `pinvi fit PROBLEM` command with its defaults (seed 0: start-up, start,
 # fit, figures, files) on this 2-core Xeon VM, otherwise idle (2026-12-16; `python scripts/front_door.py`, whose
-# results/front_door/table.csv holds them as wall_seconds)
-MEASURED_SECONDS = {"line2d": 12, "planar4": 55, "panda7": 14, "talos34": 46, "bimanual5": 12, "ik_projection": 25,
+# results/front_door/table.csv holds them as wall_seconds); talos34 re-measured 2026-12-21 with its 700 k
+# budget on a slower VM (whole command 56-62 s)
+MEASURED_SECONDS = {"line2d": 12, "planar4": 55, "panda7": 14, "talos34": 60, "bimanual5": 12, "ik_projection": 25,
                     "hierarchy": 50, "obstacles": 24, "panda7c": 31, "talos34c": 127, "talos34f": 117}
 COSTS_NOTE = "wall-clock seconds of the whole command on an idle 2-core Xeon VM"
 

@@ -177,7 +177,8 @@ def talos34_recipe():
     budget then geometric to 0.002, weights fixed and equal, the target sharpened to 0.9 T during the fit, a spread
     bonus λ = 7 on the 28 joints (`pinvi.inference.objectives.ELBO`: reverse KL narrows the components where the
     target is a flat joint box, the right arm above all, and gathers their means); after the fit two free splits
-    along each component's freest joint (50 → 200 components, no evaluation); 800 k evaluations in all.
+    along each component's freest joint (50 → 200 components, no evaluation); 700 k evaluations in all (800 k gave
+    −30.35 / 0.84 / 0.59 but 62–70 s on the slower 2-core VM of 2026-12-21; 700 k: −30.25 to −30.38, 54–56 s).
     The pure −ELBO optimum of the same steps (`--set spread_bonus=0 --set temper=1`) reaches −30.7 but spread 0.49
     and success 0.78; the bonus and the sharpening cost 0.3 nats for spread 0.59 and success 0.84.
     At T ≤ 0.5: the same start, whitened Adam relative to the starting factors (S = 10; factors 0.05, means 0.01,
@@ -185,9 +186,9 @@ def talos34_recipe():
     refine = WhitenedAdam(samples=10, rewhiten_every=0, lr={"means": 0.01, "chol_raw": 0.05, "logits": 0.0})
     sharp = dict(steps=100, rule=refine, temper=1.0, spread_bonus=0.0, final_splits=0, decay=0.1)
     return Recipe(components=50, start=SeededStart(**TALOS_START), rule=IBLR(samples=20, beta=0.6),
-                  evaluations=800_000, decay={"kind": "geometric", "final": 0.002 / 0.6, "hold": 0.2},
+                  evaluations=700_000, decay={"kind": "geometric", "final": 0.002 / 0.6, "hold": 0.2},
                   weight_freeze=1.0, temper=0.9, spread_bonus=7.0, final_splits=2, temperatures={0.5: sharp},
-                  note="T = 1: −ELBO −30.4, success 0.84, spread 0.59 (seeds 0-2); T = 0.3: success 0.98, spread 0.65")
+                  note="T = 1: −ELBO −30.3, success 0.84, spread 0.59 (seeds 0-2); T = 0.3: success 0.98, spread 0.65")
 
 
 def talos_figures(problem, model, X, ok, rng):

@@ -27,6 +27,9 @@ Metropolis–Hastings move proposed by q (accepted with min(1, w(x')/w(x)), w = 
 the jump between modes with q's masses) and k HMC transitions in coordinates whitened by q's (later the chains')
 covariance; E_p[score] is the average over the chains' states (stochastic approximation: Younes 1989, Tieleman
 2008). `standard_errors(..., draws=)` takes the Fisher information from draws of p (`hmc_draws`) instead of IS.
+Where θ̂ sits at a boundary (a width run to zero: no demonstration reaches an inequality's edge) the asymptotic SE
+does not measure the uncertainty; `log_likelihood_ratio` gives the likelihood-ratio statistic between two θ (the
+normalisers' ratio from draws of the wider density), whose signed root is the analogue of z there.
 
 **Parameters and their constraints.** A learnable parameter is named "term.key" (a term of the target and a
 parameter of its expert, `expert.params`); it is shared (no per-sample values). Adam works on free
@@ -73,7 +76,7 @@ from pinvi.inference.rules import Adam as AdamRule
 __all__ = ["CONSTRAINTS", "Parameters", "NormalPrior", "LogNormalPrior", "DirichletPrior", "learn",
            "contrastive_divergence", "LearnResult", "HISTORY_KEYS", "LEARNED_FORMAT", "CHECKPOINT_FORMAT",
            "save_learned", "load_learned", "check_data", "log_normaliser", "held_out_log_likelihood",
-           "score_covariance", "standard_errors", "expected_scores", "theta_gradient", "tune_hmc", "Whitened",
+           "score_covariance", "standard_errors", "log_likelihood_ratio", "expected_scores", "theta_gradient", "tune_hmc", "Whitened",
            "whitening", "hmc_moves", "hmc_draws"]
 
 CONSTRAINTS = ("real", "positive", "unit", "simplex")
@@ -247,6 +250,18 @@ class Parameters:
         """θ as one vector, in the order of `columns`."""
         values = self.values() if values is None else values
         return np.concatenate([np.ravel(values[n]) for n in self.names])
+
+    def unflat(self, vector):
+        """θ {name: array} from one vector in the order of `columns` (the inverse of `flat`)."""
+        v = np.asarray(vector, dtype=float).reshape(-1)
+        sizes = [int(np.prod(self.shapes[n], dtype=int)) for n in self.names]
+        if v.size != sum(sizes):
+            raise ValueError(f"θ has {sum(sizes)} entries ({', '.join(self.columns())}), got {v.size}")
+        out, i = {}, 0
+        for n, k in zip(self.names, sizes):
+            out[n] = v[i:i + k].reshape(self.shapes[n]).copy()
+            i += k
+        return out
 
     # ---------------------------------------------------------------------------------------- scores
     def _term_scores(self, term, U):
@@ -465,6 +480,53 @@ def standard_errors(parameters, q=None, n_data=None, n=20_000, rng=None, draws=N
         raise ValueError(f"n_data must be the number of demonstrations (≥ 1), got {n_data!r}")
     C, e = score_covariance(parameters, q, n, rng, draws=draws)
     return np.sqrt(np.clip(np.diag(np.linalg.pinv(C)), 0.0, None) / float(n_data)), e
+
+
+def log_likelihood_ratio(parameters, X, theta_a, theta_b, draws_b):
+    """The likelihood-ratio statistic 2 [ℓ(θ_a) − ℓ(θ_b)] of the demonstrations X (N, dim), ℓ(θ) = Σ_n log p(x_n | θ),
+    with the normalisers' ratio by importance sampling from draws of p(· | θ_b):
+    log C(θ_a) − log C(θ_b) = log E_{p(·|θ_b)}[p̃(x | θ_a) / p̃(x | θ_b)].
+
+    Unlike the asymptotic standard error (`standard_errors`), it needs no quadratic log-likelihood: it stays valid
+    where θ̂ sits at a boundary of the parameter space (a width run to zero when no demonstration reaches an
+    inequality's edge), and its signed root is the likelihood-ratio analogue of z = (θ̂ − θ)/SE (≈ N(0, 1) at the
+    truth; 2 [ℓ(θ̂) − ℓ(θ)] ≤ 4 is "within two standard errors" for one parameter). Give draws of the *wider* of
+    the two densities as θ_b (the ratio's weights are then bounded where p(· | θ_a) has its mass).
+
+    theta_a, theta_b: {name: value} (every learnable parameter) or vectors in the order of `columns`; draws_b:
+    configurations (M, dim) or chains (C, M, dim) of p(· | θ_b), e.g. `hmc_draws`. The experts' values are left as
+    they were. Returns dict statistic, stderr (from the normaliser ratio's: delta method over the draws, for chains
+    their effective number, `pinvi.evaluation.hmc.ess`, of the weights),
+    log_c_ratio, log_c_ratio_stderr, ess (of the weights), data_term (Σ_n log p̃_a − log p̃_b), n."""
+    X = check_data("X", X, int(parameters.target.dim))
+    D = np.asarray(draws_b, float)
+    D_shape = D.shape
+    D = check_data("draws_b", D.reshape(-1, D.shape[-1]) if D.ndim == 3 else D, int(parameters.target.dim))
+    thetas = [parameters.unflat(t) if not isinstance(t, dict) else t for t in (theta_a, theta_b)]
+    for t in thetas:
+        missing = [n for n in parameters.names if n not in t]
+        if missing:
+            raise ValueError(f"θ must give every learnable parameter; missing {missing}")
+    saved = parameters.values()
+    cx, cd = parameters.cache(X), parameters.cache(D)
+    try:
+        lp = []
+        for t in thetas:
+            parameters.set(t)
+            lp.append((np.asarray(cx.log_prob(), float), np.asarray(cd.log_prob(), float)))
+    finally:
+        parameters.set(saved)
+    data = float(np.sum(check_finite("log p̃ at the demonstrations", lp[0][0] - lp[1][0])))
+    lw = check_finite("log p̃_a − log p̃_b at the draws of p(· | θ_b)", lp[0][1] - lp[1][1])
+    M = len(lw)
+    log_ratio = float(logsumexp(lw) - np.log(M))
+    w = np.exp(lw - lw.max())
+    ess = float(w.sum() ** 2 / np.sum(w**2))
+    m_eff = float(np.min(chain_ess(w.reshape(D_shape[0], D_shape[1], 1)))) if len(D_shape) == 3 else float(M)
+    se = float(np.std(w, ddof=1) / (np.sqrt(m_eff) * w.mean())) if M > 1 else float("nan")
+    n = len(X)
+    return {"statistic": 2.0 * (data - n * log_ratio), "stderr": 2.0 * n * se, "log_c_ratio": log_ratio,
+            "log_c_ratio_stderr": se, "ess": ess, "data_term": data, "n": n}
 
 
 def theta_gradient(parameters, data, expected, priors=None):

@@ -47,7 +47,7 @@ from pinvi.distributions import GaussianMixture  # noqa: E402
 from pinvi.files import read_npz, save_npz  # noqa: E402
 from pinvi.inference.starts import weighted_em  # noqa: E402
 from pinvi.learning import (Parameters, contrastive_divergence, held_out_log_likelihood, hmc_draws,  # noqa: E402
-                            learn, standard_errors)
+                            learn, log_likelihood_ratio, standard_errors)
 from pinvi.problems.benchmarks import end_effector  # noqa: E402
 from pinvi.problems.learning import (LEARN_PLANAR_SETTINGS, LEARN_TALOS_SETTINGS, MODE_RADIUS,  # noqa: E402
                                      goal_masses, learn_planar, learn_talos, match_goals, planar_demonstrations,
@@ -300,6 +300,33 @@ def talos_standard_errors(problem, params, q_hat, res, n, cfg):
     return se, ess_se, se_is, {"accept": float(np.mean(hres.accept_stat)), "seconds": time.perf_counter() - t}
 
 
+def talos_likelihood_ratios(problem, params, est, true_flat, res, q_hat, X, cfg):
+    """Per parameter entry j, the signed root of the likelihood-ratio statistic 2 [ℓ(θ̂) − ℓ(θ̂ with θ_j at the truth)]
+    (`pinvi.learning.log_likelihood_ratio`; the other entries held at θ̂, which can only make the statistic larger
+    than the profile likelihood's), its normaliser ratio from HMC draws of p(· | θ̂ with θ_j true) started at the
+    learned chains. The likelihood-ratio analogue of z, valid where θ̂ sits at a boundary (a width run to zero).
+    Returns (z_lr, their stderr)."""
+    sc = cfg["talos_se"]
+    z, se = [], []
+    for j in range(len(est)):
+        theta_b = est.copy()
+        theta_b[j] = true_flat[j]
+        rng = np.random.default_rng([cfg["seed"], 25, j])
+        saved = params.values()
+        params.set(params.unflat(theta_b))
+        try:
+            x0 = res.chains if res.chains is not None else q_hat.sample(sc["chains"], rng)
+            draws, _ = hmc_draws(problem.target, x0, sc["draws"], n_warmup=sc["warmup"],
+                                 metric=q_hat.sample(sc["metric"], rng), n_leapfrog=sc["n_leapfrog"],
+                                 seed=[cfg["seed"], 26, j])
+        finally:
+            params.set(saved)
+        r = log_likelihood_ratio(params, X, est, theta_b, draws)
+        z.append(float(np.sign(est[j] - true_flat[j]) * np.sqrt(max(r["statistic"], 0.0))))
+        se.append(r["stderr"])
+    return np.array(z), np.array(se)
+
+
 def talos_study(cfg, methods, out, verbose):
     problem = learn_talos()
     target = problem.target
@@ -335,11 +362,15 @@ def talos_study(cfg, methods, out, verbose):
             ll = held_out_log_likelihood(target, X_test, q_hat, n=cfg["n_is"],
                                          rng=np.random.default_rng([cfg["seed"], 23]))
             z = np.abs(est - true_flat) / se
+            params.set(res.values)
+            z_lr, z_lr_se = talos_likelihood_ratios(problem, params, est, true_flat, res, q_hat, X, cfg)
             z_is = np.abs(est - true_flat) / se_is
             row = {"problem": "learn-talos", "method": method if method == "pinvi" else
                    (f"cd-{cfg['cd']['k']}" if method == "cd" else "pcd"), "n": n, **dict(zip(cols, est)),
                    **{f"se {c}": s for c, s in zip(cols, se)}, **{f"z {c}": v for c, v in zip(cols, z)},
                    "max_z": float(np.max(z)), "within_2se": bool(np.all(z <= 2)),
+                   **{f"z_lr {c}": v for c, v in zip(cols, z_lr)}, **{f"lr_se {c}": v for c, v in zip(cols, z_lr_se)},
+                   "max_abs_z_lr": float(np.max(np.abs(z_lr))), "within_2se_lr": bool(np.all(np.abs(z_lr) <= 2)),
                    "heldout_ll": ll["mean"], "heldout_ll_se": ll["log_z_stderr"], "ess": ll["ess"],
                    "se_ess": ess_se, "se_hmc_accept": hmc_rep["accept"], "se_seconds": hmc_rep["seconds"],
                    **{f"se_is {c}": v for c, v in zip(cols, se_is)}, "max_z_is_se": float(np.max(z_is)),
@@ -348,7 +379,7 @@ def talos_study(cfg, methods, out, verbose):
                    "seconds": res.seconds, "status": res.status}
             rows.append(row)
             log(f"{tag}: θ̂ {np.round(est, 4)} (truth {np.round(true_flat, 4)}), |θ̂ − θ|/SE {np.round(z, 2)} "
-                f"(SE by IS: {np.round(z_is, 2)}), "
+                f"(SE by IS: {np.round(z_is, 2)}), signed root of the likelihood ratio {np.round(z_lr, 2)}, "
                 f"held-out log-lik {ll['mean']:.2f} ± {ll['log_z_stderr']:.2f} (truth {ll_true['mean']:.2f}, direct "
                 f"mixture {gm['heldout_ll']:.2f})")
     params.set(truth)
@@ -423,7 +454,7 @@ def main(argv=None):
         rows, data, ll_true = talos_study(cfg, args.methods, out, args.verbose)
         rows_all += rows
         cols = ["method", "n"] + [k for k in rows[0] if k.startswith("θ:")]
-        cols += ["max_z", "within_2se", "max_z_is_se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
+        cols += ["max_z", "within_2se", "max_abs_z_lr", "within_2se_lr", "max_z_is_se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
         allcols = list(dict.fromkeys(k for r in rows for k in r))
         C.write_table(out, "talos", rows, allcols, "learn-talos: gripper target and balance margin from HMC demonstrations",
                       notes=talos_notes(data, cfg))
@@ -473,6 +504,13 @@ def talos_notes(data, cfg):
             f"and {se['draws']} draws each, whitened by {se['metric']} draws of a mixture fitted to p̃(· | θ̂); its "
             "ESS se_ess); z = |θ̂ − θ|/SE. For comparison se_is/max_z_is_se: I by importance sampling with that "
             "mixture (biased where it under-covers p).",
+            "z_lr: the signed root of the likelihood-ratio statistic 2 [ℓ(θ̂) − ℓ(θ̂ with that entry at the truth)] "
+            "(`log_likelihood_ratio`: the normalisers' ratio by importance sampling from HMC draws of p(· | θ̂ with "
+            "that entry true), the other entries held at θ̂), its stderr lr_se on the statistic; ≈ z where the "
+            "log-likelihood is quadratic, and still valid where θ̂ sits at a boundary (the balance width at n = 50: "
+            "no demonstration leaves the support polygon, so the likelihood grows as the width shrinks and the "
+            "asymptotic SE is not a measure of the uncertainty). |z_lr| ≤ 2: the truth inside the likelihood "
+            "interval of two standard errors (a likelihood drop of 2).",
             "Direct mixture: Gaussian mixtures fitted by EM to the same demonstrations on the 34-D chart, the best of "
             "K × regularisation on the held-out set itself."]
 

@@ -22,8 +22,8 @@ from pinvi.experts.mixture import GaussianMixtureExpert
 from pinvi.files import FileFormatError
 from pinvi.learning import (DirichletPrior, LogNormalPrior, NormalPrior, Parameters, Whitened, check_data,
                             contrastive_divergence, expected_scores, held_out_log_likelihood, hmc_draws, learn,
-                            load_learned, log_normaliser, save_learned, score_covariance, standard_errors,
-                            theta_gradient, whitening)
+                            load_learned, log_likelihood_ratio, log_normaliser, save_learned, score_covariance,
+                            standard_errors, theta_gradient, whitening)
 from pinvi.target import Target, Term
 from pinvi.transformations.frames import FramePosition
 from pinvi.transformations.joints import JointCoordinates
@@ -439,6 +439,40 @@ def test_standard_errors_from_draws_match_the_exact_fisher_information(data):
     # the covariance is that of the draws: wrong draws (those of another θ) give another SE
     other = exact_draws(small_target(START), 20_000, seed=12)
     assert np.max(np.abs(standard_errors(params, n_data=400, draws=other)[0] / exact_se - 1)) > 0.2
+
+
+def test_likelihood_ratio_matches_the_exact_one_on_the_grid(data):
+    """2 [ℓ(θ_a) − ℓ(θ_b)] with the normalisers from the grid, against the estimate from draws of the wider p(·|θ_b)."""
+    t = small_target()
+    params = Parameters(t, SPEC)
+    X = data[:100]
+
+    def exact_ll(values):
+        saved = params.values()
+        params.set(values)
+        try:
+            return float(np.sum(t.log_prob(X)) - len(X) * grid_log_z(t))
+        finally:
+            params.set(saved)
+
+    for change in ({"ee.std": np.array(0.32)}, {"ee.means": TRUE["ee.means"] + [[0.05, 0.0], [0.0, 0.0]]}):
+        theta_b = {**TRUE, **change}
+        exact = 2 * (exact_ll(TRUE) - exact_ll(theta_b))
+        draws = exact_draws(small_target(theta_b), 20_000, seed=21)
+        r = log_likelihood_ratio(params, X, TRUE, theta_b, draws)
+        assert r["n"] == 100 and r["ess"] > 5_000 and 0 < r["stderr"] < 1.0
+        assert r["statistic"] == pytest.approx(exact, abs=4 * r["stderr"] + 0.02)
+        # flat vectors in the order of columns() give the same; the experts keep their values
+        r2 = log_likelihood_ratio(params, X, params.flat(TRUE), params.flat(theta_b), draws)
+        assert r2["statistic"] == r["statistic"]
+        np.testing.assert_array_equal(params.values()["ee.std"], TRUE["ee.std"])
+    # the data term alone differs from the statistic by the normalisers (not a plain log p̃ difference)
+    assert abs(r["statistic"] - 2 * r["data_term"]) > 0.1
+    with pytest.raises(ValueError, match="every learnable parameter"):
+        log_likelihood_ratio(params, X, {"ee.std": np.array(0.3)}, TRUE, draws)
+    with pytest.raises(ValueError, match="entries"):
+        log_likelihood_ratio(params, X, np.zeros(3), TRUE, draws)
+    np.testing.assert_array_equal(params.unflat(params.flat(TRUE))["ee.means"], TRUE["ee.means"])
 
 
 # ------------------------------------------------------------------------------------------ the study script

@@ -21,6 +21,10 @@ Studies:
                       path then shortened by pinvi's greedy shortcut (checked straight edges, counted in its time)
     pinvi-prm-proj    OMPL's PRM on the projected space with pinvi's samples (projected), one roadmap for all queries
     pinvi-roadmap     pinvi's lazy roadmap from the mixture (`pinvi.planning.roadmap`)
+  The pinvi-prm-* settings (milestones, the build's share of roadmap expansion, seconds of OMPL's simplifier on
+  each solution) are the problem's own
+  (`PlanningProblem.planner`, with the endpoint bridges where the problem has them: `OMPLPlanner(bridge=)`);
+  --prm-milestones, --proj-milestones, --simplify override them for a study.
   Medians count time-outs at the limit (benchmarks.md). Tables planning-<problem>.csv (per query) and
   planning.md (summary beside the anchors), figures planning-<problem>.png.
 
@@ -44,12 +48,12 @@ ANCHORS = {"planning-panda": dict(solved="50/50", time=0.49, projections=23400, 
            "planning-talos": dict(solved="45/50", time=4.3, projections=40300, length=9.8)}
 LIMITS = {"planning-panda": 10.0, "planning-talos": 30.0}
 FULL = dict(queries=50, problems=["planning-panda", "planning-talos"], studies=["graph", "planning"],
-            methods=list(METHODS), milestones={"planning-panda": 1000, "planning-talos": 1500},
-            proj_milestones={"planning-panda": 300, "planning-talos": 300}, roadmap_samples=1500, fit={})
+            methods=list(METHODS), milestones=None, proj_milestones=None, simplify=None,   # None: the problem's
+            roadmap_samples=1500, fit={})
 QUICK = dict(queries=2, problems=["planning-panda"], studies=["graph", "planning"],
              methods=["ompl-rrtconnect", "pinvi-prm-chart", "pinvi-roadmap"],
              milestones={"planning-panda": 200, "planning-talos": 200},
-             proj_milestones={"planning-panda": 40, "planning-talos": 40}, roadmap_samples=400,
+             proj_milestones={"planning-panda": 40, "planning-talos": 40}, simplify=None, roadmap_samples=400,
              fit=dict(components=12, steps=80))
 COLUMNS = ["problem", "method", "query", "solved", "valid", "seconds", "projections", "checked", "length", "reason"]
 
@@ -67,6 +71,8 @@ def parser():
     ap.add_argument("--time-limit", type=float, help="seconds per query (default 10 panda, 30 talos)")
     ap.add_argument("--prm-milestones", type=int, help="milestones of pinvi-prm-chart's roadmap (every problem)")
     ap.add_argument("--proj-milestones", type=int, help="milestones of pinvi-prm-proj's roadmap (every problem)")
+    ap.add_argument("--simplify", type=float, help="seconds of OMPL's simplifier on pinvi-prm-* solutions "
+                                                   "(default: the problem's, `PlanningProblem.planner`)")
     return ap
 
 
@@ -158,16 +164,21 @@ def run_method(method, problem, model, queries, limit, cfg, seed):
         from pinvi.planning.ompl import OMPLPlanner
         kind = {"ompl-rrtconnect": ("RRTConnect", "projected", "uniform"), "ompl-prm": ("PRM", "projected", "uniform"),
                 "pinvi-prm-chart": ("PRM", "chart", "pinvi"), "pinvi-prm-proj": ("PRM", "projected", "pinvi")}[method]
-        planner = OMPLPlanner(problem, *kind, model=model if kind[2] == "pinvi" else None, seed=seed)
+        bridge = problem.planner.get("bridge") if kind[2] == "pinvi" else None
+        planner = OMPLPlanner(problem, *kind, model=model if kind[2] == "pinvi" else None, seed=seed, bridge=bridge)
         if kind[2] == "pinvi":
-            n = (cfg["milestones"] if kind[1] == "chart" else cfg["proj_milestones"])[problem.name]
-            build = planner.grow(milestones=n, seconds=600)
+            own = problem.planner
+            n = (cfg["milestones"] or {}).get(problem.name, own["chart_milestones"]) if kind[1] == "chart" else \
+                (cfg["proj_milestones"] or {}).get(problem.name, own["projected_milestones"])
+            build = planner.grow(milestones=n, seconds=600, expand=problem.planner.get("expand", 0.0))
+        simplify = (cfg["simplify"] or {}).get(problem.name, problem.planner["simplify"]) if kind[2] == "pinvi" else 0.0
         fresh = kind == ("PRM", "projected", "uniform")
 
         def solve(q):
             if fresh:
                 planner.planner.clear()
-            return planner.solve(q["start"], q["goal"], seconds=limit, shorten=kind[2] == "pinvi")
+            return planner.solve(q["start"], q["goal"], seconds=limit, simplify=simplify, shorten=kind[2] == "pinvi",
+                                 targets=(q["start_target"], q["goal_target"]) if bridge else None)
     for q in queries:
         r = solve(q)
         valid = bool(r.solved and r.info.get("valid", True))
@@ -258,10 +269,13 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser().parse_args(argv)
     cfg = C.settings(args, QUICK, FULL)
+    names = ("planning-panda", "planning-talos")
     if args.prm_milestones:
-        cfg["milestones"] = {k: args.prm_milestones for k in FULL["milestones"]}
+        cfg["milestones"] = {k: args.prm_milestones for k in names}
     if args.proj_milestones:
-        cfg["proj_milestones"] = {k: args.proj_milestones for k in FULL["proj_milestones"]}
+        cfg["proj_milestones"] = {k: args.proj_milestones for k in names}
+    if args.simplify is not None:
+        cfg["simplify"] = {k: args.simplify for k in names}
     out = C.out_dir(args.out)
     t0 = time.perf_counter()
     graph_rows, summary_rows = [], []

@@ -4,6 +4,7 @@ limits): every returned path re-checked by independent code; a missing `ompl` gi
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_roadmap import Recheck, panda, panda_model  # noqa: F401  (the shared fixtures)
 
@@ -95,3 +96,49 @@ def test_script_quick(tmp_path):
     graph = list(csv.DictReader(open(tmp_path / "graph.csv")))
     assert graph[0]["problem"] == "line2d" and graph[0]["graph_components"] == "1"
     assert (tmp_path / "graph.png").is_file() and (tmp_path / "planning-planning-panda.png").is_file()
+
+
+def test_endpoint_bridge_through_product_draws(panda, panda_model, monkeypatch):
+    """An endpoint no milestone reaches directly is bridged through a draw of q · N(y | T(x), σ²) (forced here by
+    refusing the endpoint's direct connections); the bridged path is re-checked by independent code."""
+    bridge = dict(term="workspace", std=0.1, draws=64, candidates=30, after=0.0)
+    planner = pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, seed=0, bridge=bridge)
+    planner.grow(milestones=150, seconds=60)
+    q = panda.queries()[2]
+    reach = planner._reach
+    refused = []
+
+    def no_direct(x, V, k):                          # the endpoints themselves reach no milestone
+        if any(np.array_equal(x, e) for e in (q["start"], q["goal"])):
+            refused.append(True)
+            return None
+        return reach(x, V, k)
+
+    monkeypatch.setattr(planner, "_reach", no_direct)
+    monkeypatch.setattr(planner, "_query", lambda s, g, t, real=planner._query: real(s, g, t if len(refused) else 0.0))
+    targets = (q["start_target"][:2], q["goal_target"][:2])          # the workspace term is the gripper's (x, y)
+    r = planner.solve(q["start"], q["goal"], seconds=20, targets=targets)
+    assert len(refused) == 2 and r.info["bridged"] == [True, True], r.reason
+    assert r.solved and r.info["valid"], r.reason
+    Recheck(panda).path(r.path, q["start"], q["goal"])
+    with pytest.raises(ValueError, match="bridge="):
+        pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, seed=0).solve(
+            q["start"], q["goal"], targets=targets)
+    with pytest.raises(ValueError, match="not a term"):
+        pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, bridge={**bridge, "term": "nope"})
+    with pytest.raises(ValueError, match="PRM with the mixture"):
+        pompl.OMPLPlanner(panda, "RRTConnect", "projected", "uniform", bridge=bridge)
+
+
+def test_grow_with_roadmap_expansion(panda, panda_model):
+    """A build that alternates pinvi's samples and OMPL's expansion reaches its milestones and plans valid paths."""
+    planner = pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, seed=0)
+    grown = planner.grow(milestones=150, seconds=60, expand=1 / 3)
+    assert grown["milestones"] >= 150 and grown["drawn"] > 0
+    q = panda.queries()[1]
+    r = planner.solve(q["start"], q["goal"], seconds=5)
+    assert r.solved and r.info["valid"], r.reason
+    Recheck(panda).path(r.path, q["start"], q["goal"])
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="expand"):
+            planner.grow(milestones=160, expand=bad)

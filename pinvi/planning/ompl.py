@@ -19,6 +19,17 @@ space): PRM and PRM*; RRTConnect always samples uniformly (and projects on the p
 roadmap between queries (`clearQuery`): `OMPLPlanner.grow` builds it once from the sampler, each `solve` then
 connects the query's start and goal.
 
+**Endpoint bridges** (`bridge=`, for a PRM with pinvi's sampler and a grown roadmap). Query configurations can
+sit where the mixture has little mass (the planning-talos starts: IK solutions under the plate with joints at their
+limits, 3–5 rad in the chart from every milestone), so none of their nearest milestones is reachable by a checked
+motion. When the PRM has not solved a query after `bridge["after"]` seconds, each endpoint x whose nearest
+roadmap milestones are all out of reach is bridged through draws of the product of the mixture with the query's
+task objective at that endpoint, q(x) · N(y | T(x), σ²) (`pinvi.inference.warmstart.LinearisedProduct`: T the
+problem's term `bridge["term"]`, e.g. the gripper position, y the query's target): configurations that put the
+gripper where the endpoint has it but are typical of q elsewhere, so they often reach both the endpoint and the
+roadmap. A bridge is x → draw → milestone, both motions checked by the motion validator; the PRM then connects
+the two milestones, and the path is bridge + roadmap path + bridge (every state re-checked).
+
 Counts per query: `projections` = calls of the constraint's projection (OMPL's Newton projection, for sampling,
 interpolation and motion checks alike), `checked` = states checked for validity. Every returned path is densified to
 the problem's resolution (geodesic interpolation on the projected space, then straight cuts) so that every state of
@@ -116,11 +127,13 @@ class OMPLPlanner:
     planner: "RRTConnect", "PRM" or "PRMstar"; space: "projected" or "chart"; sampler: "uniform" or "pinvi" (needs
     `model`, a fitted mixture on the problem's chart); seed seeds OMPL's RNG (once per process: OMPL's seed is global)
     and the mixture's draws; batch: mixture draws per refill; tolerance, delta, lam: the projected space's settings;
-    step: RRTConnect's range (None: OMPL's default); neighbours: PRM's k.
+    step: RRTConnect's range (None: OMPL's default); neighbours: PRM's k; bridge: None or the endpoint bridges'
+    settings (module docstring) {"term", "std", "draws" (per endpoint), "candidates" (draws nearest to the endpoint
+    tried), "after" (seconds of the plain PRM first)}, used by `solve` when it is given the query's `targets`.
     """
 
     def __init__(self, problem, planner="RRTConnect", space="projected", sampler="uniform", model=None, seed=0,
-                 batch=256, tolerance=1e-3, delta=0.05, lam=2.0, step=None, neighbours=10):
+                 batch=256, tolerance=1e-3, delta=0.05, lam=2.0, step=None, neighbours=10, bridge=None):
         ob, og, ou = require_ompl()
         for name, value, valid in (("planner", planner, PLANNERS), ("space", space, SPACES),
                                    ("sampler", sampler, SAMPLERS)):
@@ -135,6 +148,16 @@ class OMPLPlanner:
                              "do not let pinvi replace: use planner='PRM' (or 'PRMstar') with sampler='pinvi'")
         if space == "projected" and getattr(problem, "constraint", None) is None:
             raise ValueError(f"problem {problem.name!r} has no equality constraint for a projected space")
+        if bridge is not None:
+            if sampler != "pinvi" or planner == "RRTConnect":
+                raise ValueError("endpoint bridges need a PRM with the mixture's samples (sampler='pinvi')")
+            missing = {"term", "std", "draws", "candidates", "after"} - set(bridge)
+            if missing:
+                raise ValueError(f"bridge settings miss {sorted(missing)}")
+            names = [t.name for t in problem.target.terms]
+            if bridge["term"] not in names:
+                raise ValueError(f"bridge term {bridge['term']!r} is not a term of {problem.name} ({names})")
+        self.bridge, self._product = (dict(bridge) if bridge is not None else None), None
         ou.setLogLevel(ou.LOG_WARN)
         _seed_ompl(ou, seed)
         self.ob, self.og = ob, og
@@ -230,6 +253,10 @@ class OMPLPlanner:
     def _refill(self):
         X = self.model.sample(self.batch, self.rng)
         self.counts["drawn"] += len(X)
+        self.buffer = self._valid_draws(X)
+
+    def _valid_draws(self, X):
+        """The draws X that are valid, each projected onto the manifold first on a projected space (counted)."""
         if self.space_name == "projected":
             out = []
             for x in X:
@@ -241,12 +268,15 @@ class OMPLPlanner:
             ok, _ = self.problem.valid(X)
             self.counts["checked"] += len(X)
             X = X[ok]
-        self.buffer = X
+        return X
 
     # ------------------------------------------------------------------------------------------ planning
-    def grow(self, seconds=None, milestones=None):
+    def grow(self, seconds=None, milestones=None, expand=0.0):
         """Grow a PRM's roadmap from the sampler before the queries, until `milestones` milestones or `seconds`
-        (one of them is needed). Returns (and adds to `self.grown`) the time, milestones and counts of the build."""
+        (one of them is needed). expand: the share of the time given to OMPL's roadmap expansion (random bounce
+        walks from the milestones with the fewest connections, in slices alternating with the sampling, as OMPL's
+        PRM does while it solves: 1/3 there); it fills the gaps between far-apart milestones. Returns (and adds to
+        `self.grown`) the time, milestones and counts of the build."""
         if self.planner_name == "RRTConnect":
             raise ValueError("only a PRM has a roadmap to grow")
         if seconds is None and milestones is None:
@@ -259,49 +289,149 @@ class OMPLPlanner:
         target = np.inf if milestones is None else int(milestones)
         cond = ob.PlannerTerminationCondition(
             lambda: time.perf_counter() - t0 > limit or self.planner.milestoneCount() >= target)
+        if not 0.0 <= float(expand) < 1.0:
+            raise ValueError(f"expand must be in [0, 1), got {expand!r}")
         while not cond():
-            self.planner.growRoadmapPtc(cond)
+            if expand > 0:                                   # slices of 1 s of sampling, expand/(1 − expand) s of expansion
+                t1 = time.perf_counter()
+                self.planner.growRoadmapPtc(ob.PlannerTerminationCondition(
+                    lambda: cond() or time.perf_counter() - t1 > 1.0))
+                if cond():
+                    break
+                t2 = time.perf_counter()
+                self.planner.expandRoadmapPtc(ob.PlannerTerminationCondition(
+                    lambda: cond() or time.perf_counter() - t2 > expand / (1.0 - expand)))
+            else:
+                self.planner.growRoadmapPtc(cond)
         out = {"seconds": time.perf_counter() - t0, "milestones": self.planner.milestoneCount(),
                **{k: self.counts[k] - before[k] for k in ("projections", "checked", "drawn")}}
         for k, v in out.items():
             self.grown[k] = v if k == "milestones" else self.grown[k] + v
         return out
 
-    def solve(self, start, goal, seconds=10.0, simplify=0.0, shorten=False):
-        """One query: a `PlanResult` with the densified path (None if OMPL found no exact solution in `seconds`),
-        its counts and `info` (status, valid, states of the raw solution). simplify: seconds of OMPL's path
-        simplifier; shorten: then pinvi's greedy shortcut over the dense path (`roadmap.shortcut`: straight edges in
-        the chart checked at the resolution, no projection), counted in the query's time and checks."""
-        start, goal = (np.asarray(v, float).reshape(-1) for v in (start, goal))
-        before = dict(self.counts)
-        t0 = time.perf_counter()
+    def _query(self, start, goal, seconds):
         if self.planner_name == "RRTConnect":
             self.setup.clear()
         else:
             self.planner.clearQuery()
             self.setup.getProblemDefinition().clearSolutionPaths()
         self.setup.setStartAndGoalStates(self._state(start), self._state(goal))
-        status = self.setup.solve(float(seconds))
+        return self.setup.solve(float(seconds))
+
+    def _segment(self, a, b):
+        """The states of the motion a → b as the motion validator checks it (the geodesic on a projected space)."""
+        if self.space_name != "projected":
+            return np.stack([a, b])
+        seg = self.og.PathGeometric(self.si, self._state(a), self._state(b))
+        seg.interpolate()
+        return np.array([self.read(s) for s in seg.getStates()])
+
+    def _dense(self, P, ends, either):
+        """The path through the solution's states P (and the bridges `ends`, in their checked directions) at the
+        problem's resolution: each motion as the validator checks it (the geodesic on a projected space). With
+        `either`, a roadmap edge whose geodesic is invalid is taken as the reversed geodesic of the other direction
+        when that one is valid (OMPL's PRM checks a roadmap edge in one direction and may use it in the other)."""
+        res = self.problem.resolution
+        pieces = []
+        for a, b in zip(P[:-1], P[1:]):
+            S = self._segment(a, b)
+            if either and not np.all(self.problem.valid(densify(S, res))[0]):
+                R = self._segment(b, a)[::-1]
+                if np.all(self.problem.valid(densify(R, res))[0]):
+                    S = R
+            pieces.append(S[:-1])
+        states = np.concatenate(pieces + [P[-1:]])
+        if ends is not None:                                   # bridge + roadmap path + bridge (checked directions)
+            head = [self._segment(a, b)[:-1] for a, b in zip(ends[0][:-1], ends[0][1:])]
+            tail = [self._segment(a, b)[::-1][1:] for a, b in zip(ends[1][:-1], ends[1][1:])][::-1]
+            states = np.concatenate(head + [states] + tail)
+        return densify(states, res)
+
+    def milestones(self):
+        """The roadmap's milestones with at least one edge, (M, dim)."""
+        data = self.ob.PlannerData(self.si)
+        self.planner.getPlannerData(data)
+        keep = [i for i in range(data.numVertices()) if len(data.getEdges(i))]
+        return np.array([self.read(data.getVertex(i).getState()) for i in keep]).reshape(-1, self.problem.dim)
+
+    def _reach(self, x, V, k):
+        """The first of the k milestones nearest to x that a checked motion x → milestone reaches, or None."""
+        for i in np.argsort(np.linalg.norm(V - x, axis=1))[:k]:
+            if self.motion.checkMotion(self._state(x), self._state(V[i])):
+                return V[i]
+        return None
+
+    def _bridge_end(self, x, y, V, deadline):
+        """[x, (draw,) milestone]: x's own nearest reachable milestone, else one through a draw of the product of
+        the mixture with the task objective at y (module docstring); None if neither is found before `deadline`."""
+        from pinvi.inference.warmstart import LinearisedProduct
+        b, k = self.bridge, self.planner.getMaxNearestNeighbors()
+        v = self._reach(x, V, k)
+        if v is not None:
+            return [x, v]
+        if self._product is None:
+            self._product = LinearisedProduct(self.model, self.problem.target, b["term"], b["std"])
+        y = np.asarray(y, float).reshape(1, -1)
+        D = self._valid_draws(self._product.sample(np.repeat(y, int(b["draws"]), axis=0), self.rng))
+        for j in np.argsort(np.linalg.norm(D - x, axis=1))[:int(b["candidates"])]:
+            if time.perf_counter() > deadline:
+                return None
+            if self.motion.checkMotion(self._state(x), self._state(D[j])):
+                v = self._reach(D[j], V, k)
+                if v is not None:
+                    return [x, D[j], v]
+        return None
+
+    def solve(self, start, goal, seconds=10.0, simplify=0.0, shorten=False, targets=None):
+        """One query: a `PlanResult` with the densified path (None if OMPL found no exact solution in `seconds`),
+        its counts and `info` (status, valid, states of the raw solution, bridged endpoints). simplify: seconds of
+        OMPL's path simplifier; shorten: then pinvi's greedy shortcut over the dense path (`roadmap.shortcut`:
+        straight edges in the chart checked at the resolution, no projection), counted in the query's time and
+        checks; targets: the query's task targets (y_start, y_goal) for the endpoint bridges (module docstring;
+        needs `bridge=` at construction)."""
+        start, goal = (np.asarray(v, float).reshape(-1) for v in (start, goal))
+        if targets is not None and self.bridge is None:
+            raise ValueError("targets are for the endpoint bridges: construct the planner with bridge=")
+        before = dict(self.counts)
+        t0 = time.perf_counter()
+        first = float(seconds) if targets is None else min(float(seconds), float(self.bridge["after"]))
+        status = self._query(start, goal, first)
         exact = bool(self.setup.haveExactSolutionPath())
+        ends, bridged = None, []
+        if not exact and targets is not None:
+            deadline = t0 + float(seconds)
+            V = self.milestones()
+            ends = [self._bridge_end(x, y, V, deadline) for x, y in ((start, targets[0]), (goal, targets[1]))]
+            bridged = [len(e) > 2 if e is not None else None for e in ends]
+            if time.perf_counter() < deadline:
+                if all(e is not None for e in ends):
+                    status = self._query(ends[0][-1], ends[1][-1], deadline - time.perf_counter())
+                else:                                       # no bridge: the plain PRM for the rest of the time
+                    ends = None
+                    status = self._query(start, goal, deadline - time.perf_counter())
+                exact = bool(self.setup.haveExactSolutionPath())
         path, raw = None, 0
         if exact:
             if simplify > 0:
                 self.setup.simplifySolution(float(simplify))
             sol = self.og.PathGeometric(self.setup.getSolutionPath())
             raw = sol.getStateCount()
-            if self.space_name == "projected":
-                sol.interpolate()                              # the geodesic between consecutive states
-            path = densify(np.array([self.read(s) for s in sol.getStates()]), self.problem.resolution)
+            P = np.array([self.read(s) for s in sol.getStates()])
+            path = self._dense(P, ends, either=False)
+            if self.space_name == "projected" and not np.all(self.problem.valid(path)[0]):
+                path = self._dense(P, ends, either=True)
             if shorten and np.all(self.problem.valid(path)[0]):
                 path, checked, _ = shortcut(self.problem, path)
                 self.counts["checked"] += checked
         seconds_used = time.perf_counter() - t0
         out = PlanResult(path=path, seconds=seconds_used,
-                         reason="" if exact else f"OMPL: {status.asString()} within {seconds:g} s",
+                         reason="" if exact else f"OMPL: {status.asString()} within {seconds:g} s" + "".join(
+                             f"; the {w} reaches no milestone, directly or through {self.bridge['draws']} product draws"
+                             for w, b in zip(("start", "goal"), bridged) if b is None),
                          checked=self.counts["checked"] - before["checked"],
                          projections=self.counts["projections"] - before["projections"])
         out.info.update(status=status.asString(), raw_states=raw, drawn=self.counts["drawn"] - before["drawn"],
-                        functions=self.counts["functions"] - before["functions"])
+                        functions=self.counts["functions"] - before["functions"], bridged=bridged)
         if path is not None:
             out.length = path_length(path)
             ok, _ = self.problem.valid(path)

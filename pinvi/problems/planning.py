@@ -153,7 +153,10 @@ class PathValidity:
         if not len(rows):
             return per["box"].copy(), per
         model, data = self.robot.model, self.data
-        Q = self.robot.to_q(X[list(rows)])
+        if len(rows) <= 8:                  # a planner's state by state: Pinocchio's integrate (the batch one is NumPy)
+            Q = [pin.integrate(model, self.robot.q_ref, X[n]) for n in rows]
+        else:
+            Q = self.robot.to_q(X[list(rows)])
         for q, n in zip(Q, rows):
             if self.com:
                 pin.centerOfMass(model, data, q, False)                # forward kinematics and the CoM
@@ -239,7 +242,12 @@ class PlanningProblem(Problem):
     """A planning benchmark: a `Problem` (robot, target of the constraint set, box, recipe) with the path validity
     (`valid`, also what `success` reports), the checking resolution, the equality constraint of OMPL's projected
     space, the constraint-only problem the IK projection climbs (`constraint_problem`), whether roadmap edges
-    project their intermediate points (`project_edges`), and the query set."""
+    project their intermediate points (`project_edges`), the query set, and the settings pinvi plans it with
+    (`planner`: milestones of the roadmap grown once from the mixture for the PRM on the constraint set
+    ("chart_milestones") and on OMPL's projected space ("projected_milestones"), the share of that build given to
+    OMPL's roadmap expansion ("expand", `OMPLPlanner.grow`), seconds of OMPL's path simplifier
+    on each solution before pinvi's shortcut ("simplify"), optionally the endpoint bridges ("bridge", the settings
+    of `pinvi.planning.ompl.OMPLPlanner`'s bridge=))."""
 
     resolution: float = 0.05
     validity: object = None
@@ -249,6 +257,8 @@ class PlanningProblem(Problem):
     query_name: str = ""
     query_keys: tuple = ("x_start", "x_goal")
     terms_for_recheck: dict = field(default_factory=dict)
+    planner: dict = field(default_factory=lambda: dict(chart_milestones=1000, projected_milestones=300, expand=0.0,
+                                                       simplify=0.0))
 
     def valid(self, X, all_checks=False):
         """(ok (N,), {check: (N,) bool}): the benchmark's validity of chart points (hard, state by state)."""
@@ -316,7 +326,8 @@ def planning_panda():
                            {"sphere": (PANDA_SPHERE_CENTER, PANDA_SPHERE_RADIUS), "workspace": PANDA_WORKSPACE},
                            recipe=planning_panda_recipe(), resolution=0.05, validity=validity, constraint=constraint,
                            constraint_problem=cproblem, query_name="panda", query_keys=("q_start", "q_goal"),
-                           terms_for_recheck=recheck)
+                           terms_for_recheck=recheck,
+                           planner=dict(chart_milestones=1000, projected_milestones=300, expand=0.0, simplify=0.0))
 
 
 def talos_planning_box(r):
@@ -382,7 +393,11 @@ def planning_talos():
                             "collision_distance": everything},
                            recipe=planning_talos_recipe(), resolution=0.01, validity=validity, constraint=constraint,
                            constraint_problem=cproblem, query_name="talos", query_keys=("x_start", "x_goal"),
-                           terms_for_recheck=recheck)
+                           terms_for_recheck=recheck,
+                           # a third of the build expands the roadmap (median path 12 -> 5); bridges for the starts
+                           # under the plate that no milestone reaches
+                           planner=dict(chart_milestones=1500, projected_milestones=300, expand=1 / 3, simplify=1.0,
+                                        bridge=dict(term="workspace", std=0.03, draws=512, candidates=60, after=5.0)))
 
 
 PLANNING = {"planning-panda": planning_panda, "planning-talos": planning_talos}

@@ -333,11 +333,16 @@ class OMPLPlanner:
         when that one is valid (OMPL's PRM checks a roadmap edge in one direction and may use it in the other)."""
         res = self.problem.resolution
         pieces = []
+        def valid(S):
+            D = densify(S, res)
+            self.counts["checked"] += len(D)
+            return bool(np.all(self.problem.valid(D)[0]))
+
         for a, b in zip(P[:-1], P[1:]):
             S = self._segment(a, b)
-            if either and not np.all(self.problem.valid(densify(S, res))[0]):
+            if either and not valid(S):
                 R = self._segment(b, a)[::-1]
-                if np.all(self.problem.valid(densify(R, res))[0]):
+                if valid(R):
                     S = R
             pieces.append(S[:-1])
         states = np.concatenate(pieces + [P[-1:]])

@@ -424,10 +424,15 @@ def log_normaliser(target, q, n=100_000, rng=None, chunk=20_000):
         X = q.sample(min(chunk, n - s), rng)
         lw.append(np.asarray(target.log_prob(X), float) - q.log_prob(X))
     lw = check_finite("log p̃ − log q at the draws of q", np.concatenate(lw))
-    m = lw.max()
-    w = np.exp(lw - m)
-    return Normaliser(float(m + np.log(w.mean())), float(np.std(w, ddof=1) / (np.sqrt(n) * w.mean())),
-                      float(w.sum() ** 2 / np.sum(w**2)), int(n))
+    return Normaliser(*_log_mean_weight(lw, n), int(n))
+
+
+def _log_mean_weight(lw, n_eff):
+    """(log mean w, its standard error by the delta method std(w) / (√n_eff mean w), the weights' ESS) of
+    importance weights given as log w (M,); n_eff: the draws' effective number (M for independent draws)."""
+    w = np.exp(lw - lw.max())
+    se = float(np.std(w, ddof=1) / (np.sqrt(n_eff) * w.mean())) if len(lw) > 1 else float("nan")
+    return float(lw.max() + np.log(w.mean())), se, float(w.sum() ** 2 / np.sum(w**2))
 
 
 def held_out_log_likelihood(target, X, q, n=100_000, rng=None):
@@ -518,12 +523,9 @@ def log_likelihood_ratio(parameters, X, theta_a, theta_b, draws_b):
         parameters.set(saved)
     data = float(np.sum(check_finite("log p̃ at the demonstrations", lp[0][0] - lp[1][0])))
     lw = check_finite("log p̃_a − log p̃_b at the draws of p(· | θ_b)", lp[0][1] - lp[1][1])
-    M = len(lw)
-    log_ratio = float(logsumexp(lw) - np.log(M))
     w = np.exp(lw - lw.max())
-    ess = float(w.sum() ** 2 / np.sum(w**2))
-    m_eff = float(np.min(chain_ess(w.reshape(D_shape[0], D_shape[1], 1)))) if len(D_shape) == 3 else float(M)
-    se = float(np.std(w, ddof=1) / (np.sqrt(m_eff) * w.mean())) if M > 1 else float("nan")
+    m_eff = float(np.min(chain_ess(w.reshape(D_shape[0], D_shape[1], 1)))) if len(D_shape) == 3 else float(len(lw))
+    log_ratio, se, ess = _log_mean_weight(lw, m_eff)
     n = len(X)
     return {"statistic": 2.0 * (data - n * log_ratio), "stderr": 2.0 * n * se, "log_c_ratio": log_ratio,
             "log_c_ratio_stderr": se, "ess": ess, "data_term": data, "n": n}
@@ -732,11 +734,11 @@ class _ChainEstimator(_QEstimator):
         """Chains at draws of q, whitened by the covariance of 20·dim draws, then `burn_in` HMC iterations with a
         dual-averaged step size."""
         target = self.parameters.target
-        self.white = whitening(target, self.q.sample(max(1000, 20 * int(target.dim)), rng))
+        metric = self.q.sample(max(1000, 20 * int(target.dim)), rng)
         X0 = self.q.sample(self.chains, rng)
-        res = HMC(self.white, n_chains=self.chains, n_leapfrog=self.n_leapfrog, step_size=0.1, shared_step=True,
-                  adapt_mass=False, seed=self._seed(it, 1)).run(self.white.to_z(X0), n_draws=0,
-                                                                n_warmup=self.burn_in)
+        _, res = hmc_draws(target, X0, 0, n_warmup=self.burn_in, metric=metric, n_leapfrog=self.n_leapfrog,
+                           seed=self._seed(it, 1))
+        self.white = whitening(target, metric)
         self.X = self.white.to_x(res.warmup_samples[:, -1]) if self.burn_in else X0
         self.step_size = float(np.mean(res.step_size))
         return res.evaluations

@@ -285,16 +285,21 @@ def _nanmean(v):
     return float(np.mean(v[np.isfinite(v)])) if np.any(np.isfinite(v)) else float("nan")
 
 
+def talos_draws(problem, res, q_hat, cfg, rng, seed):
+    """HMC draws of p(· | the target's current θ) with the study's settings (`pinvi.learning.hmc_draws`): chains
+    started at the learned chains (or draws of q_hat for a method without them), whitened by draws of q_hat."""
+    sc = cfg["talos_se"]
+    x0 = res.chains if res.chains is not None else q_hat.sample(sc["chains"], rng)
+    return hmc_draws(problem.target, x0, sc["draws"], n_warmup=sc["warmup"], metric=q_hat.sample(sc["metric"], rng),
+                     n_leapfrog=sc["n_leapfrog"], seed=seed)
+
+
 def talos_standard_errors(problem, params, q_hat, res, n, cfg):
     """The asymptotic SE of θ̂ from HMC draws of p(· | θ̂) (`pinvi.learning.hmc_draws`: chains started at the learned
     chains, or at draws of q_hat for a method without them, whitened by q_hat's draws), and, for comparison, by IS
     with q_hat (biased where q_hat under-covers p). Returns (se, its ESS, se by IS, {accept, seconds})."""
-    sc = cfg["talos_se"]
-    rng = np.random.default_rng([cfg["seed"], 22])
-    x0 = res.chains if res.chains is not None else q_hat.sample(sc["chains"], rng)
     t = time.perf_counter()
-    draws, hres = hmc_draws(problem.target, x0, sc["draws"], n_warmup=sc["warmup"],
-                            metric=q_hat.sample(sc["metric"], rng), n_leapfrog=sc["n_leapfrog"], seed=[cfg["seed"], 24])
+    draws, hres = talos_draws(problem, res, q_hat, cfg, np.random.default_rng([cfg["seed"], 22]), [cfg["seed"], 24])
     se, ess_se = standard_errors(params, n_data=n, draws=draws)
     se_is, _ = standard_errors(params, q_hat, n, n=cfg["n_is"] // 5, rng=np.random.default_rng([cfg["seed"], 22]))
     return se, ess_se, se_is, {"accept": float(np.mean(hres.accept_stat)), "seconds": time.perf_counter() - t}
@@ -306,19 +311,15 @@ def talos_likelihood_ratios(problem, params, est, true_flat, res, q_hat, X, cfg)
     than the profile likelihood's), its normaliser ratio from HMC draws of p(· | θ̂ with θ_j true) started at the
     learned chains. The likelihood-ratio analogue of z, valid where θ̂ sits at a boundary (a width run to zero).
     Returns (z_lr, their stderr)."""
-    sc = cfg["talos_se"]
     z, se = [], []
     for j in range(len(est)):
         theta_b = est.copy()
         theta_b[j] = true_flat[j]
-        rng = np.random.default_rng([cfg["seed"], 25, j])
         saved = params.values()
         params.set(params.unflat(theta_b))
         try:
-            x0 = res.chains if res.chains is not None else q_hat.sample(sc["chains"], rng)
-            draws, _ = hmc_draws(problem.target, x0, sc["draws"], n_warmup=sc["warmup"],
-                                 metric=q_hat.sample(sc["metric"], rng), n_leapfrog=sc["n_leapfrog"],
-                                 seed=[cfg["seed"], 26, j])
+            draws, _ = talos_draws(problem, res, q_hat, cfg, np.random.default_rng([cfg["seed"], 25, j]),
+                                   [cfg["seed"], 26, j])
         finally:
             params.set(saved)
         r = log_likelihood_ratio(params, X, est, theta_b, draws)

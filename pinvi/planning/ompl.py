@@ -41,6 +41,7 @@ import time
 
 import numpy as np
 
+from pinvi.inference.warmstart import LinearisedProduct
 from pinvi.planning.roadmap import PlanResult, densify, interpolate, path_length, shortcut
 
 __all__ = ["OMPLMissing", "require_ompl", "OMPLPlanner", "PLANNERS", "SPACES", "SAMPLERS"]
@@ -369,7 +370,6 @@ class OMPLPlanner:
     def _bridge_end(self, x, y, V, deadline):
         """[x, (draw,) milestone]: x's own nearest reachable milestone, else one through a draw of the product of
         the mixture with the task objective at y (module docstring); None if neither is found before `deadline`."""
-        from pinvi.inference.warmstart import LinearisedProduct
         b, k = self.bridge, self.planner.getMaxNearestNeighbors()
         v = self._reach(x, V, k)
         if v is not None:
@@ -415,7 +415,7 @@ class OMPLPlanner:
                     ends = None
                     status = self._query(start, goal, deadline - time.perf_counter())
                 exact = bool(self.setup.haveExactSolutionPath())
-        path, raw = None, 0
+        path, raw, ok = None, 0, None
         if exact:
             if simplify > 0:
                 self.setup.simplifySolution(float(simplify))
@@ -423,11 +423,14 @@ class OMPLPlanner:
             raw = sol.getStateCount()
             P = np.array([self.read(s) for s in sol.getStates()])
             path = self._dense(P, ends, either=False)
-            if self.space_name == "projected" and not np.all(self.problem.valid(path)[0]):
+            ok = self.problem.valid(path)[0]
+            if self.space_name == "projected" and not np.all(ok):
                 path = self._dense(P, ends, either=True)
-            if shorten and np.all(self.problem.valid(path)[0]):
+                ok = self.problem.valid(path)[0]
+            if shorten and np.all(ok):
                 path, checked, _ = shortcut(self.problem, path)
                 self.counts["checked"] += checked
+                ok = None                                      # a new path: re-checked below
         seconds_used = time.perf_counter() - t0
         out = PlanResult(path=path, seconds=seconds_used,
                          reason="" if exact else f"OMPL: {status.asString()} within {seconds:g} s" + "".join(
@@ -439,7 +442,8 @@ class OMPLPlanner:
                         functions=self.counts["functions"] - before["functions"], bridged=bridged)
         if path is not None:
             out.length = path_length(path)
-            ok, _ = self.problem.valid(path)
+            if ok is None:
+                ok = self.problem.valid(path)[0]
             out.info["valid"] = bool(np.all(ok))
             out.info["invalid_states"] = int((~ok).sum())
             if not out.info["valid"]:

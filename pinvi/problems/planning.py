@@ -153,10 +153,7 @@ class PathValidity:
         if not len(rows):
             return per["box"].copy(), per
         model, data = self.robot.model, self.data
-        if len(rows) <= 8:                  # a planner's state by state: Pinocchio's integrate (the batch one is NumPy)
-            Q = [pin.integrate(model, self.robot.q_ref, X[n]) for n in rows]
-        else:
-            Q = self.robot.to_q(X[list(rows)])
+        Q = self.robot.to_q(X[list(rows)])
         for q, n in zip(Q, rows):
             if self.com:
                 pin.centerOfMass(model, data, q, False)                # forward kinematics and the CoM

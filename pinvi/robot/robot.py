@@ -557,8 +557,8 @@ class Robot:
     def to_q(self, X):
         """q = integrate(q_ref, x) for a batch X (N, nv): (N, nq)."""
         X = check_batch("x", X, self.nv)
-        if self._general:
-            return np.array([pin.integrate(self.model, self.q_ref, x) for x in X])
+        if self._general or X.shape[0] <= 8:        # a few rows: Pinocchio's integrate (the NumPy one costs 0.3 ms)
+            return np.array([pin.integrate(self.model, self.q_ref, x) for x in X]).reshape(-1, self.nq)
         Q = np.empty((X.shape[0], self.nq))
         iv = self.actuated
         Q[:, self._q_of_v[iv]] = self.q_ref[self._q_of_v[iv]] + X[:, iv]

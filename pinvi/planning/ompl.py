@@ -274,9 +274,9 @@ class OMPLPlanner:
     # ------------------------------------------------------------------------------------------ planning
     def grow(self, seconds=None, milestones=None, expand=0.0):
         """Grow a PRM's roadmap from the sampler before the queries, until `milestones` milestones or `seconds`
-        (one of them is needed). expand: the share of the time given to OMPL's roadmap expansion (random bounce
+        (one of them is needed). expand: the share of the milestones from OMPL's roadmap expansion (random bounce
         walks from the milestones with the fewest connections, in slices alternating with the sampling, as OMPL's
-        PRM does while it solves: 1/3 there); it fills the gaps between far-apart milestones. Returns (and adds to
+        PRM alternates while it solves: a third of its time there); it fills the gaps between far-apart milestones. Returns (and adds to
         `self.grown`) the time, milestones and counts of the build."""
         if self.planner_name == "RRTConnect":
             raise ValueError("only a PRM has a roadmap to grow")
@@ -292,16 +292,18 @@ class OMPLPlanner:
             lambda: time.perf_counter() - t0 > limit or self.planner.milestoneCount() >= target)
         if not 0.0 <= float(expand) < 1.0:
             raise ValueError(f"expand must be in [0, 1), got {expand!r}")
+        # slices counted in milestones and checks, not seconds, so that the same seed builds the same roadmap: 20
+        # from the sampler, then as many from the expansion as makes its share `expand` (or, where its walks find
+        # few valid states, at most 2000 checked states per milestone it was to add)
+        grown = round(20 * expand / (1.0 - expand)) if expand > 0 else 0
         while not cond():
-            if expand > 0:                                   # slices of 1 s of sampling, expand/(1 − expand) s of expansion
-                t1 = time.perf_counter()
+            if grown:
+                stop = min(self.planner.milestoneCount() + 20, target)
                 self.planner.growRoadmapPtc(ob.PlannerTerminationCondition(
-                    lambda: cond() or time.perf_counter() - t1 > 1.0))
-                if cond():
-                    break
-                t2 = time.perf_counter()
+                    lambda: cond() or self.planner.milestoneCount() >= stop))
+                stop, checks = min(self.planner.milestoneCount() + grown, target), self.counts["checked"] + 2000 * grown
                 self.planner.expandRoadmapPtc(ob.PlannerTerminationCondition(
-                    lambda: cond() or time.perf_counter() - t2 > expand / (1.0 - expand)))
+                    lambda: cond() or self.planner.milestoneCount() >= stop or self.counts["checked"] >= checks))
             else:
                 self.planner.growRoadmapPtc(cond)
         out = {"seconds": time.perf_counter() - t0, "milestones": self.planner.milestoneCount(),

@@ -177,7 +177,8 @@ def run_method(method, problem, model, queries, limit, cfg, seed):
         def solve(q):
             if fresh:
                 planner.planner.clear()
-            return planner.solve(q["start"], q["goal"], seconds=limit, simplify=simplify, shorten=kind[2] == "pinvi",
+            return planner.solve(q["start"], q["goal"], seconds=limit, simplify=simplify,
+                                 shorten=problem.planner.get("shortcut", True) if kind[2] == "pinvi" else False,
                                  targets=(q["start_target"], q["goal_target"]) if bridge else None)
     for q in queries:
         r = solve(q)

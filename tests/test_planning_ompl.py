@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from test_roadmap import Recheck, panda, panda_model  # noqa: F401  (the shared fixtures)
 
@@ -118,7 +119,7 @@ def test_endpoint_bridge_through_product_draws(panda, panda_model, monkeypatch):
     monkeypatch.setattr(planner, "_query", lambda s, g, t, real=planner._query: real(s, g, t if len(refused) else 0.0))
     targets = (q["start_target"][:2], q["goal_target"][:2])          # the workspace term is the gripper's (x, y)
     r = planner.solve(q["start"], q["goal"], seconds=20, targets=targets)
-    assert len(refused) == 2 and r.info["bridged"] == [True, True], r.reason
+    assert len(refused) == 2 and r.info["bridged"] == ["product", "product"], r.reason
     assert r.solved and r.info["valid"], r.reason
     Recheck(panda).path(r.path, q["start"], q["goal"])
     with pytest.raises(ValueError, match="bridge="):
@@ -128,6 +129,83 @@ def test_endpoint_bridge_through_product_draws(panda, panda_model, monkeypatch):
         pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, bridge={**bridge, "term": "nope"})
     with pytest.raises(ValueError, match="PRM with the mixture"):
         pompl.OMPLPlanner(panda, "RRTConnect", "projected", "uniform", bridge=bridge)
+    for bad in ((0.05, -0.1), 0.05, ("a",)):
+        with pytest.raises(ValueError, match="retreat must be a sequence of positive distances"):
+            pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, bridge={**bridge, "retreat": bad})
+
+
+def test_endpoint_bridge_through_a_retreat(panda, panda_model, monkeypatch):
+    """An endpoint no milestone reaches directly is bridged through a retreat (an IK solution near it with the
+    bridge term moved by a few centimetres) before any product draw: forced by refusing the endpoints' direct
+    connections; each retreat state keeps the constraints, sits at its offset and the path is re-checked."""
+    bridge = dict(term="workspace", std=0.1, draws=64, candidates=30, after=0.0, retreat=(0.03, 0.06))
+    planner = pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, seed=0, bridge=bridge)
+    planner.grow(milestones=150, seconds=60)
+    q = panda.queries()[3]
+    reach, retreats = planner._reach, planner._retreats
+    seen = []
+
+    def no_direct(x, V, k):
+        if any(np.array_equal(x, e) for e in (q["start"], q["goal"])):
+            return None
+        return reach(x, V, k)
+
+    def recorded(x, y):
+        R = retreats(x, y)
+        seen.append((x, y, R))
+        return R
+
+    monkeypatch.setattr(planner, "_reach", no_direct)
+    monkeypatch.setattr(planner, "_retreats", recorded)
+    monkeypatch.setattr(planner, "_query", lambda s, g, t, real=planner._query: real(s, g, t if len(seen) else 0.0))
+    targets = (q["start_target"][:2], q["goal_target"][:2])
+    r = planner.solve(q["start"], q["goal"], seconds=20, targets=targets)
+    assert r.info["bridged"] == ["retreat", "retreat"], r.reason
+    assert r.solved and r.info["valid"], r.reason
+    rc = Recheck(panda)
+    rc.path(r.path, q["start"], q["goal"])
+    tcp = panda.robot.frame_id("panda_hand_tcp")
+    for x, y, R in seen:
+        assert len(R) > 0 and rc.states(R).all()
+        data = panda.robot.model.createData()
+        for v in R:                                          # the gripper moved by one of the offsets ±s e_i
+            pin.framesForwardKinematics(panda.robot.model, data, panda.robot.to_q(v[None])[0])
+            shift = np.abs(data.oMf[tcp].translation[:2] - y)
+            assert min(abs(shift.max() - s) for s in bridge["retreat"]) < 0.01 and shift.min() < 0.01, shift
+        d = np.linalg.norm(R - x, axis=1)
+        assert np.all(np.diff(d) >= 0)                       # nearest first
+
+
+def test_milestones_of_the_largest_component(panda, panda_model):
+    """The bridges join the roadmap's largest connected component (found here by a breadth-first search of OMPL's
+    planner data): a small build has several components, and `milestones()` returns exactly the largest."""
+    planner = pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, seed=0)
+    planner.grow(milestones=25, seconds=60)
+    data = planner.ob.PlannerData(planner.si)
+    planner.planner.getPlannerData(data)
+    n = data.numVertices()
+    nbrs = [set(data.getEdges(i)) for i in range(n)]
+    for i in range(n):
+        for j in list(nbrs[i]):
+            nbrs[j].add(i)
+    seen, parts = set(), []
+    for i in range(n):
+        if i in seen or not nbrs[i]:
+            continue
+        part, todo = set(), [i]
+        while todo:
+            v = todo.pop()
+            if v not in part:
+                part.add(v)
+                todo += list(nbrs[v] - part)
+        seen |= part
+        parts.append(part)
+    assert len(parts) > 1, "the small build should leave the roadmap in pieces"
+    big = max(parts, key=len)
+    expect = np.array([planner.read(data.getVertex(i).getState()) for i in sorted(big)])
+    got = planner.milestones()
+    assert got.shape == expect.shape and np.allclose(np.sort(got, axis=0), np.sort(expect, axis=0))
+    assert len(planner.milestones(largest=False)) == sum(len(p) for p in parts)
 
 
 def test_grow_with_roadmap_expansion(panda, panda_model):

@@ -8,7 +8,7 @@ import pytest
 from conftest import assert_close_rel, central_jacobian
 
 import pinvi
-from pinvi.planning.roadmap import Roadmap, check_edge, densify, interpolate, path_length, project_points
+from pinvi.planning.roadmap import Roadmap, check_edge, densify, interpolate, path_length, project_points, shortcut
 from pinvi.problems.planning import (PANDA_HEIGHT, PANDA_SPHERE_CENTER, PANDA_SPHERE_RADIUS, TALOS_PLATE_CENTER,
                                      TALOS_PLATE_SIZE, planning_panda, planning_talos)
 from pinvi.transformations.frames import FrameAxis
@@ -141,6 +141,32 @@ def test_frame_axis_jacobian(panda):
 
 
 # ------------------------------------------------------------------------------------------ roadmap
+def test_validity_does_not_depend_on_the_states_checked_before():
+    """States within GJK's tolerance of contact (found by bisection along straight lines of planning-talos queries)
+    get the same collision answer whatever was checked before them (coal's warm start made 4 of 56 flip)."""
+    p = planning_talos()
+    qs = p.queries()
+    rng = np.random.default_rng(0)
+    answers = []
+    for q in qs[:12]:
+        P = interpolate(q["start"], q["goal"], p.resolution)
+        col = p.valid(P, all_checks=True)[1]["collision"]
+        for i in np.flatnonzero(col[1:] != col[:-1])[:6]:
+            lo, hi, c_lo = P[i], P[i + 1], col[i]
+            for _ in range(45):
+                m = 0.5 * (lo + hi)
+                if p.valid(m[None], all_checks=True)[1]["collision"][0] == c_lo:
+                    lo = m
+                else:
+                    hi = m
+            for x in (lo, hi):
+                seen = {bool(p.valid(np.vstack([P[rng.integers(len(P), size=3)], x[None]]), all_checks=True)[1]
+                             ["collision"][-1]) for _ in range(8)}
+                seen.add(bool(p.valid(x[None], all_checks=True)[1]["collision"][0]))
+                answers.append(len(seen))
+    assert len(answers) > 40 and max(answers) == 1, f"{sum(a > 1 for a in answers)} of {len(answers)} flip"
+
+
 def test_roadmap_paths_recheck(panda, panda_model):
     road = Roadmap.from_mixture(panda, panda_model, samples=400, seed=0)
     assert road.build_counts["valid"] > 100
@@ -153,6 +179,27 @@ def test_roadmap_paths_recheck(panda, panda_model):
         assert r.projections == 0 and r.checked > 0
     n, labels = road.components()
     assert len(labels) == len(road.nodes) and 1 <= n < len(road.nodes)
+
+
+def test_shortcut_passes_and_random_tries(panda, panda_model):
+    """More greedy passes and random shortcuts shorten a roadmap path further; every result re-checks (valid states,
+    steps within the resolution, the same endpoints), the same seed gives the same path, a path is never longer."""
+    road = Roadmap.from_mixture(panda, panda_model, samples=400, seed=0)
+    rc = Recheck(panda)
+    lengths = []
+    for q in panda.queries()[:4]:
+        r = road.query(q["start"], q["goal"], seconds=20, shortcut=False)
+        assert r.solved, r.reason
+        one, c1, _ = shortcut(panda, r.path)
+        more, c2, _ = shortcut(panda, r.path, passes=4, tries=60, rng=3)
+        again, _, _ = shortcut(panda, r.path, passes=4, tries=60, rng=3)
+        for P in (one, more):
+            rc.path(P, q["start"], q["goal"])
+        assert np.array_equal(more, again) and c2 >= c1 > 0
+        assert path_length(more) <= path_length(one) + 1e-9 <= path_length(r.path) + 2e-9
+        lengths.append((path_length(r.path), path_length(one), path_length(more)))
+    raw, one, more = np.sum(lengths, axis=0)
+    assert more < one < raw, lengths
 
 
 def test_roadmap_reasons(panda, panda_model):

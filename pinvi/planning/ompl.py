@@ -22,12 +22,17 @@ connects the query's start and goal.
 **Endpoint bridges** (`bridge=`, for a PRM with pinvi's sampler and a grown roadmap). Query configurations can
 sit where the mixture has little mass (the planning-talos starts: IK solutions under the plate with joints at their
 limits, 3–5 rad in the chart from every milestone), so none of their nearest milestones is reachable by a checked
-motion. When the PRM has not solved a query after `bridge["after"]` seconds, each endpoint x whose nearest
-roadmap milestones are all out of reach is bridged through draws of the product of the mixture with the query's
+motion. When the PRM has not solved a query after `bridge["after"]` seconds, each endpoint x is joined to the
+roadmap's largest connected component (the roadmap also keeps earlier queries' endpoints and the small components
+their failed attempts grew: joining those never connects the query): directly when one of its nearest milestones
+there is reachable; else through a **retreat** (`bridge["retreat"]`: distances s), an IK solution from x and pulled
+towards it (`pinvi.ik.solve_ik`, the problem's other terms kept) with the bridge term moved to y + d, d = ±s along
+each of its axes (an endpoint whose gripper touches the plate reaches the roadmap once the gripper has backed off a
+few centimetres); else through draws of the product of the mixture with the query's
 task objective at that endpoint, q(x) · N(y | T(x), σ²) (`pinvi.inference.warmstart.LinearisedProduct`: T the
 problem's term `bridge["term"]`, e.g. the gripper position, y the query's target): configurations that put the
 gripper where the endpoint has it but are typical of q elsewhere, so they often reach both the endpoint and the
-roadmap. A bridge is x → draw → milestone, both motions checked by the motion validator; the PRM then connects
+roadmap. A bridge is x → (retreat or draw →) milestone, every motion checked by the motion validator; the PRM then connects
 the two milestones, and the path is bridge + roadmap path + bridge (every state re-checked).
 
 Counts per query: `projections` = calls of the constraint's projection (OMPL's Newton projection, for sampling,
@@ -40,9 +45,14 @@ PRM on a projected space can return paths over edges checked in the other direct
 import time
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
+from pinvi.experts import Gaussian
+from pinvi.ik import solve_ik
 from pinvi.inference.warmstart import LinearisedProduct
 from pinvi.planning.roadmap import PlanResult, densify, interpolate, path_length, shortcut
+from pinvi.target import Target, Term
 
 __all__ = ["OMPLMissing", "require_ompl", "OMPLPlanner", "PLANNERS", "SPACES", "SAMPLERS"]
 
@@ -130,7 +140,8 @@ class OMPLPlanner:
     and the mixture's draws; batch: mixture draws per refill; tolerance, delta, lam: the projected space's settings;
     step: RRTConnect's range (None: OMPL's default); neighbours: PRM's k; bridge: None or the endpoint bridges'
     settings (module docstring) {"term", "std", "draws" (per endpoint), "candidates" (draws nearest to the endpoint
-    tried), "after" (seconds of the plain PRM first)}, used by `solve` when it is given the query's `targets`.
+    tried), "after" (seconds of the plain PRM first), optionally "retreat" (distances)}, used by `solve` when it is
+    given the query's `targets`.
     """
 
     def __init__(self, problem, planner="RRTConnect", space="projected", sampler="uniform", model=None, seed=0,
@@ -158,7 +169,11 @@ class OMPLPlanner:
             names = [t.name for t in problem.target.terms]
             if bridge["term"] not in names:
                 raise ValueError(f"bridge term {bridge['term']!r} is not a term of {problem.name} ({names})")
+            retreat = bridge.get("retreat", ())
+            if not (isinstance(retreat, (tuple, list)) and all(isinstance(v, (int, float)) and v > 0 for v in retreat)):
+                raise ValueError(f"bridge retreat must be a sequence of positive distances, got {retreat!r}")
         self.bridge, self._product = (dict(bridge) if bridge is not None else None), None
+        self._retreat_target = None
         ou.setLogLevel(ou.LOG_WARN)
         _seed_ompl(ou, seed)
         self.ob, self.og = ob, og
@@ -355,12 +370,21 @@ class OMPLPlanner:
             states = np.concatenate(head + [states] + tail)
         return densify(states, res)
 
-    def milestones(self):
-        """The roadmap's milestones with at least one edge, (M, dim)."""
+    def milestones(self, largest=True):
+        """The roadmap's milestones, (M, dim): those of its largest connected component (largest=True: where a
+        query's endpoints should join it, since the roadmap also keeps the endpoints of earlier queries and the small
+        components their failed attempts grew), else every milestone with an edge."""
         data = self.ob.PlannerData(self.si)
         self.planner.getPlannerData(data)
-        keep = [i for i in range(data.numVertices()) if len(data.getEdges(i))]
-        return np.array([self.read(data.getVertex(i).getState()) for i in keep]).reshape(-1, self.problem.dim)
+        n = data.numVertices()
+        pairs = np.array([(i, j) for i in range(n) for j in data.getEdges(i)], int).reshape(-1, 2)
+        if largest and len(pairs):
+            A = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+            _, label = connected_components(A, directed=False)
+            keep = np.flatnonzero(label == np.bincount(label[pairs[:, 0]]).argmax())
+        else:
+            keep = np.unique(pairs)
+        return np.array([self.read(data.getVertex(int(i)).getState()) for i in keep]).reshape(-1, self.problem.dim)
 
     def _reach(self, x, V, k):
         """The first of the k milestones nearest to x that a checked motion x → milestone reaches, or None."""
@@ -369,32 +393,62 @@ class OMPLPlanner:
                 return V[i]
         return None
 
+    def _retreats(self, x, y):
+        """The endpoint's retreats (module docstring), nearest first: IK solutions from x, pulled towards it, with the
+        bridge term at y + d for the offsets d = ±s e_i (s in bridge["retreat"], σ = min s / 10), projected onto the
+        manifold on a projected space, valid, and reached from x by a checked motion."""
+        b = self.bridge
+        if self._retreat_target is None:
+            t = next(t for t in self.problem.target.terms if t.name == b["term"])
+            g = Gaussian(np.zeros(t.transformation.dim), std=min(b["retreat"]) / 10)
+
+            def bind(Y):
+                g.mean = Y
+            terms = [u for u in self.problem.target.terms if u is not t] + [Term(t.transformation, g, name=t.name)]
+            self._retreat_target = Target(self.problem.robot, terms, name=f"{self.problem.name}-retreat",
+                                          task_dim=t.transformation.dim, bind=bind)
+        m = self._retreat_target.task_dim
+        D = np.concatenate([s * np.concatenate([np.eye(m), -np.eye(m)]) for s in b["retreat"]])
+        X0 = np.repeat(x[None], len(D), axis=0)
+        R = solve_ik(self._retreat_target, X0, y=y[None] + D, max_iters=60, checks=False, prior=(X0, 1.0)).X
+        R = self._valid_draws(R)
+        return [r for r in R[np.argsort(np.linalg.norm(R - x, axis=1))]
+                if self.motion.checkMotion(self._state(x), self._state(r))]
+
     def _bridge_end(self, x, y, V, deadline):
-        """[x, (draw,) milestone]: x's own nearest reachable milestone, else one through a draw of the product of
-        the mixture with the task objective at y (module docstring); None if neither is found before `deadline`."""
+        """(path [x, ..., milestone], how): x's own nearest reachable milestone ("direct"), else one a retreat of x
+        reaches ("retreat"), else one through a draw of the product of the mixture with the task objective at y
+        ("product"; module docstring); (None, None) if none is found before `deadline`."""
         b, k = self.bridge, self.planner.getMaxNearestNeighbors()
         v = self._reach(x, V, k)
         if v is not None:
-            return [x, v]
+            return [x, v], "direct"
+        y = np.asarray(y, float).reshape(-1)
+        if b.get("retreat"):
+            for r in self._retreats(x, y):
+                if time.perf_counter() > deadline:
+                    return None, None
+                v = self._reach(r, V, k)
+                if v is not None:
+                    return [x, r, v], "retreat"
         if self._product is None:
             self._product = LinearisedProduct(self.model, self.problem.target, b["term"], b["std"])
-        y = np.asarray(y, float).reshape(1, -1)
-        D = self._valid_draws(self._product.sample(np.repeat(y, int(b["draws"]), axis=0), self.rng))
+        D = self._valid_draws(self._product.sample(np.repeat(y[None], int(b["draws"]), axis=0), self.rng))
         for j in np.argsort(np.linalg.norm(D - x, axis=1))[:int(b["candidates"])]:
             if time.perf_counter() > deadline:
-                return None
+                return None, None
             if self.motion.checkMotion(self._state(x), self._state(D[j])):
                 v = self._reach(D[j], V, k)
                 if v is not None:
-                    return [x, D[j], v]
-        return None
+                    return [x, D[j], v], "product"
+        return None, None
 
     def solve(self, start, goal, seconds=10.0, simplify=0.0, shorten=False, targets=None):
         """One query: a `PlanResult` with the densified path (None if OMPL found no exact solution in `seconds`),
         its counts and `info` (status, valid, states of the raw solution, bridged endpoints). simplify: seconds of
-        OMPL's path simplifier; shorten: then pinvi's greedy shortcut over the dense path (`roadmap.shortcut`:
-        straight edges in the chart checked at the resolution, no projection), counted in the query's time and
-        checks; targets: the query's task targets (y_start, y_goal) for the endpoint bridges (module docstring;
+        OMPL's path simplifier; shorten: then pinvi's shortcuts over the dense path (`roadmap.shortcut`: straight
+        edges in the chart checked at the resolution, no projection; True: one greedy pass, or a dict of its passes
+        and random tries), counted in the query's time and checks; targets: the query's task targets (y_start, y_goal) for the endpoint bridges (module docstring;
         needs `bridge=` at construction)."""
         start, goal = (np.asarray(v, float).reshape(-1) for v in (start, goal))
         if targets is not None and self.bridge is None:
@@ -407,9 +461,10 @@ class OMPLPlanner:
         ends, bridged = None, []
         if not exact and targets is not None:
             deadline = t0 + float(seconds)
-            V = self.milestones()
-            ends = [self._bridge_end(x, y, V, deadline) for x, y in ((start, targets[0]), (goal, targets[1]))]
-            bridged = [len(e) > 2 if e is not None else None for e in ends]
+            V = self.milestones(largest=True)
+            ends, bridged = zip(*[self._bridge_end(x, y, V, deadline) for x, y in ((start, targets[0]),
+                                                                                     (goal, targets[1]))])
+            ends, bridged = list(ends), list(bridged)
             if time.perf_counter() < deadline:
                 if all(e is not None for e in ends):
                     status = self._query(ends[0][-1], ends[1][-1], deadline - time.perf_counter())
@@ -430,13 +485,15 @@ class OMPLPlanner:
                 path = self._dense(P, ends, either=True)
                 ok = self.problem.valid(path)[0]
             if shorten and np.all(ok):
-                path, checked, _ = shortcut(self.problem, path)
+                path, checked, _ = shortcut(self.problem, path, **({} if shorten is True else dict(shorten)),
+                                            rng=self.rng)
                 self.counts["checked"] += checked
                 ok = None                                      # a new path: re-checked below
         seconds_used = time.perf_counter() - t0
         out = PlanResult(path=path, seconds=seconds_used,
                          reason="" if exact else f"OMPL: {status.asString()} within {seconds:g} s" + "".join(
-                             f"; the {w} reaches no milestone, directly or through {self.bridge['draws']} product draws"
+                             f"; the {w} reaches no milestone, directly, " + ("through a retreat, " if self.bridge.get("retreat") else "")
+                             + f"or through {self.bridge['draws']} product draws"
                              for w, b in zip(("start", "goal"), bridged) if b is None),
                          checked=self.counts["checked"] - before["checked"],
                          projections=self.counts["projections"] - before["projections"])

@@ -114,25 +114,45 @@ def check_edge(problem, a, b, project=False, resolution=None):
     return (P if ok else None), checked, len(inner)
 
 
-def shortcut(problem, path, candidates=12, project=False):
-    """Greedy shortening of a valid dense path: from state i, the farthest of `candidates` later states (evenly
-    spaced up to the end) that a checked straight edge reaches replaces the stretch in between. Returns (path,
-    states checked, projections); the result's states are all checked, consecutive ones within the resolution."""
+def shortcut(problem, path, candidates=12, project=False, passes=1, tries=0, rng=None):
+    """Shortening of a valid dense path. A greedy pass: from state i, the farthest of `candidates` later states
+    (evenly spaced up to the end) that a checked straight edge reaches replaces the stretch in between; up to `passes`
+    passes, until one shortens the path by less than 1 %. Then `tries` random shortcuts (OMPL's `shortcutPath`
+    idea): two states i < j drawn from `rng` (a seed or Generator), the stretch between them replaced by a checked
+    straight edge when that is at least 5 % shorter. Returns (path, states checked, projections); the result's states
+    are all checked, consecutive ones within the resolution."""
     P = np.asarray(path, float)
-    out, i, checked, projections = [P[:1]], 0, 0, 0
-    while i < len(P) - 1:
-        js = np.unique(np.linspace(i + 1, len(P) - 1, candidates).round().astype(int))[::-1]
-        for j in js:
-            if j == i + 1:
-                out.append(P[j:j + 1])
-                break
-            pts, c, pr = check_edge(problem, P[i], P[j], project)
-            checked, projections = checked + c, projections + pr
-            if pts is not None:
-                out.append(pts[1:])
-                break
-        i = int(j)
-    return np.concatenate(out), checked, projections
+    checked = projections = 0
+    for _ in range(int(passes)):
+        before = path_length(P)
+        out, i = [P[:1]], 0
+        while i < len(P) - 1:
+            js = np.unique(np.linspace(i + 1, len(P) - 1, candidates).round().astype(int))[::-1]
+            for j in js:
+                if j == i + 1:
+                    out.append(P[j:j + 1])
+                    break
+                pts, c, pr = check_edge(problem, P[i], P[j], project)
+                checked, projections = checked + c, projections + pr
+                if pts is not None:
+                    out.append(pts[1:])
+                    break
+            i = int(j)
+        P = np.concatenate(out)
+        if path_length(P) > 0.99 * before:
+            break
+    rng = np.random.default_rng(rng)
+    for _ in range(int(tries)):
+        if len(P) < 3:
+            break
+        i, j = np.sort(rng.choice(len(P), 2, replace=False))
+        if j - i < 2 or np.linalg.norm(P[j] - P[i]) > 0.95 * path_length(P[i:j + 1]):
+            continue
+        pts, c, pr = check_edge(problem, P[i], P[j], project)
+        checked, projections = checked + c, projections + pr
+        if pts is not None:
+            P = np.concatenate([P[:i], pts, P[j + 1:]])
+    return P, checked, projections
 
 
 class Roadmap:

@@ -29,9 +29,11 @@ start and goal configurations, copied from the shared benchmark data and shipped
 
 import json
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import coal
 import numpy as np
 import pinocchio as pin
 
@@ -86,11 +88,19 @@ def query_file(name):
 # ------------------------------------------------------------------------------------------ validity
 class CollisionTest:
     """Boolean coal collision test of a set of geometry pairs (those of a `CollisionDistance`), with a
-    bounding-sphere pre-test: only pairs whose spheres overlap reach coal."""
+    bounding-sphere pre-test: only pairs whose spheres overlap reach coal. No GJK warm start from the previous call
+    (coal's cached guess, on by default in Pinocchio's requests): with it, a state within GJK's tolerance of contact
+    was valid after some states and invalid after others (4 of 56 such states on planning-talos), so a path checked
+    piecewise could fail its re-check."""
 
     def __init__(self, distance):
         self.gmodel = distance.gmodel
         self.gdata = pin.GeometryData(self.gmodel)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            for req in self.gdata.collisionRequests:
+                req.enable_cached_gjk_guess = False
+                req.gjk_initial_guess = coal.GJKInitialGuess.DefaultGuess
         objs = self.gmodel.geometryObjects
         joints, centre, radius = [], [], []
         for o in objs:
@@ -243,8 +253,9 @@ class PlanningProblem(Problem):
     (`planner`: milestones of the roadmap grown once from the mixture for the PRM on the constraint set
     ("chart_milestones") and on OMPL's projected space ("projected_milestones"), the share of that build given to
     OMPL's roadmap expansion ("expand", `OMPLPlanner.grow`), seconds of OMPL's path simplifier
-    on each solution before pinvi's shortcut ("simplify"), optionally the endpoint bridges ("bridge", the settings
-    of `pinvi.planning.ompl.OMPLPlanner`'s bridge=))."""
+    on each solution before pinvi's shortcut ("simplify"), optionally that shortcut's passes and random tries
+    ("shortcut", `pinvi.planning.roadmap.shortcut`; default one greedy pass) and the endpoint bridges ("bridge", the
+    settings of `pinvi.planning.ompl.OMPLPlanner`'s bridge=))."""
 
     resolution: float = 0.05
     validity: object = None
@@ -394,7 +405,9 @@ def planning_talos():
                            # a third of the build expands the roadmap (median path 12 -> 5); bridges for the starts
                            # under the plate that no milestone reaches
                            planner=dict(chart_milestones=1500, projected_milestones=300, expand=1 / 3, simplify=1.0,
-                                        bridge=dict(term="workspace", std=0.03, draws=512, candidates=60, after=5.0)))
+                                        shortcut=dict(passes=4, tries=100),
+                                        bridge=dict(term="workspace", std=0.03, draws=512, candidates=60, after=5.0,
+                                                    retreat=(0.05, 0.1, 0.15))))
 
 
 PLANNING = {"planning-panda": planning_panda, "planning-talos": planning_talos}

@@ -21,10 +21,10 @@ Studies:
                       path then shortened by pinvi's greedy shortcut (checked straight edges, counted in its time)
     pinvi-prm-proj    OMPL's PRM on the projected space with pinvi's samples (projected), one roadmap for all queries
     pinvi-roadmap     pinvi's lazy roadmap from the mixture (`pinvi.planning.roadmap`)
-  The pinvi-prm-* settings (milestones, the build's share of roadmap expansion, seconds of OMPL's simplifier on
-  each solution) are the problem's own
-  (`PlanningProblem.planner`, with the endpoint bridges where the problem has them: `OMPLPlanner(bridge=)`);
-  --prm-milestones, --proj-milestones, --simplify override them for a study.
+  The pinvi-prm-* planners are the problem's own (`OMPLPlanner.for_problem`: milestones, the build's share of
+  roadmap expansion, the endpoint bridges, OMPL's simplifier and pinvi's shortcut per solution, the time limit, all
+  from `PlanningProblem.planner`); --prm-milestones, --proj-milestones, --simplify, --time-limit override them for a
+  study.
   Medians count time-outs at the limit (benchmarks.md). Tables planning-<problem>.csv (per query) and
   planning.md (summary beside the anchors), figures planning-<problem>.png.
 
@@ -46,7 +46,6 @@ from _common import plt  # noqa: E402
 METHODS = ("ompl-rrtconnect", "ompl-prm", "pinvi-prm-chart", "pinvi-prm-proj", "pinvi-roadmap")
 ANCHORS = {"planning-panda": dict(solved="50/50", time=0.49, projections=23400, length=5.65),
            "planning-talos": dict(solved="45/50", time=4.3, projections=40300, length=9.8)}
-LIMITS = {"planning-panda": 10.0, "planning-talos": 30.0}
 FULL = dict(queries=50, problems=["planning-panda", "planning-talos"], studies=["graph", "planning"],
             methods=list(METHODS), milestones=None, proj_milestones=None, simplify=None,   # None: the problem's
             roadmap_samples=1500, fit={})
@@ -162,24 +161,21 @@ def run_method(method, problem, model, queries, limit, cfg, seed):
         solve = lambda q: road.query(q["start"], q["goal"], seconds=limit)  # noqa: E731
     else:
         from pinvi.planning.ompl import OMPLPlanner
-        kind = {"ompl-rrtconnect": ("RRTConnect", "projected", "uniform"), "ompl-prm": ("PRM", "projected", "uniform"),
-                "pinvi-prm-chart": ("PRM", "chart", "pinvi"), "pinvi-prm-proj": ("PRM", "projected", "pinvi")}[method]
-        bridge = problem.planner.get("bridge") if kind[2] == "pinvi" else None
-        planner = OMPLPlanner(problem, *kind, model=model if kind[2] == "pinvi" else None, seed=seed, bridge=bridge)
-        if kind[2] == "pinvi":
-            own = problem.planner
-            n = (cfg["milestones"] or {}).get(problem.name, own["chart_milestones"]) if kind[1] == "chart" else \
-                (cfg["proj_milestones"] or {}).get(problem.name, own["projected_milestones"])
-            build = planner.grow(milestones=n, seconds=600, expand=problem.planner.get("expand", 0.0))
-        simplify = (cfg["simplify"] or {}).get(problem.name, problem.planner["simplify"]) if kind[2] == "pinvi" else 0.0
-        fresh = kind == ("PRM", "projected", "uniform")
+        if method.startswith("pinvi-prm-"):                    # the problem's own settings (PlanningProblem.planner)
+            space = {"pinvi-prm-chart": "chart", "pinvi-prm-proj": "projected"}[method]
+            n = (cfg["milestones" if space == "chart" else "proj_milestones"] or {}).get(problem.name)
+            planner = OMPLPlanner.for_problem(problem, model, space=space, seed=seed, milestones=n,
+                                              simplify=(cfg["simplify"] or {}).get(problem.name))
+            build = dict(planner.grown)
+            solve = lambda q: planner.plan(q, seconds=limit)  # noqa: E731
+        else:                                                   # OMPL's own constrained planning
+            kind = {"ompl-rrtconnect": "RRTConnect", "ompl-prm": "PRM"}[method]
+            planner = OMPLPlanner(problem, kind, "projected", "uniform", seed=seed)
 
-        def solve(q):
-            if fresh:
-                planner.planner.clear()
-            return planner.solve(q["start"], q["goal"], seconds=limit, simplify=simplify,
-                                 shorten=problem.planner.get("shortcut", True) if kind[2] == "pinvi" else False,
-                                 targets=(q["start_target"], q["goal_target"]) if bridge else None)
+            def solve(q):
+                if kind == "PRM":
+                    planner.planner.clear()                      # a roadmap per query
+                return planner.solve(q["start"], q["goal"], seconds=limit)
     for q in queries:
         r = solve(q)
         valid = bool(r.solved and r.info.get("valid", True))
@@ -227,7 +223,7 @@ def planning_study(out, cfg, seed, limit_override, summary_rows):
     for name in cfg["problems"]:
         problem = PLANNING[name]()
         queries = problem.queries()[:cfg["queries"]]
-        limit = limit_override or LIMITS[name]
+        limit = limit_override or problem.planner["seconds"]
         model = mixture(problem, out, seed, cfg)
         rows = []
         for method in methods:

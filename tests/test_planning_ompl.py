@@ -220,3 +220,38 @@ def test_grow_with_roadmap_expansion(panda, panda_model):
     for bad in (1.0, -0.1):
         with pytest.raises(ValueError, match="expand"):
             planner.grow(milestones=160, expand=bad)
+
+
+def test_for_problem_plans_with_the_problem_s_settings(panda, panda_model):
+    """`OMPLPlanner.for_problem` builds the planner the problem asks for (its space, milestones unless overridden,
+    time limit, simplifier, shortcut, bridges) and `plan(query)` returns a re-checked path; `plan` on a planner built
+    by hand says how to build one."""
+    planner = pompl.OMPLPlanner.for_problem(panda, panda_model, seed=0, milestones=150)
+    own = panda.planner
+    assert planner.space_name == own["space"] and planner.sampler_name == "pinvi" and planner.planner_name == "PRM"
+    assert planner.grown["milestones"] >= 150 and planner.bridge == own.get("bridge")
+    assert planner.settings == dict(seconds=own["seconds"], simplify=own["simplify"], shorten=own.get("shortcut", True))
+    q = panda.queries()[6]
+    r = planner.plan(q)
+    assert r.solved and r.info["valid"], r.reason
+    Recheck(panda).path(r.path, q["start"], q["goal"])
+    with pytest.raises(ValueError, match="for_problem"):
+        pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model).plan(q)
+
+
+@pytest.mark.slow
+def test_planning_talos_paths_recheck():
+    """planning-talos as a user plans it (the recipe's mixture, `for_problem`, `plan`): a plain query, one whose
+    endpoints need the largest component (2) and one whose goal needs a retreat (29); every path re-checked by
+    independent code (coal distances, Pinocchio's placements). About 5 minutes."""
+    import pinvi
+    from pinvi.problems.planning import planning_talos
+    problem = planning_talos()
+    model = pinvi.solve(problem, seed=0, progress=False, evaluate=False).model
+    planner = pompl.OMPLPlanner.for_problem(problem, model, seed=0)
+    rc = Recheck(problem)
+    for i in (0, 2, 29):
+        q = problem.queries()[i]
+        r = planner.plan(q)
+        assert r.solved and r.info["valid"], (i, r.reason)
+        rc.path(r.path, q["start"], q["goal"])

@@ -222,6 +222,33 @@ class OMPLPlanner:
         self.setup.setPlanner(self.planner)
         self.grown = {"seconds": 0.0, "milestones": 0, "projections": 0, "checked": 0, "drawn": 0}
 
+    @classmethod
+    def for_problem(cls, problem, model, space=None, seed=0, milestones=None, simplify=None, build_seconds=600.0):
+        """OMPL's PRM with pinvi's sampler as the problem plans (`problem.planner`: the space, the roadmap's
+        milestones and its share of expansion, the endpoint bridges, OMPL's simplifier seconds, pinvi's shortcut,
+        the query time limit), its roadmap grown (`self.grown`); `plan(query)` then answers a query with those
+        settings. space, milestones, simplify override the problem's for a study; build_seconds caps the build."""
+        own = problem.planner
+        space = own.get("space", "chart") if space is None else space
+        planner = cls(problem, "PRM", space, "pinvi", model=model, seed=seed, bridge=own.get("bridge"))
+        n = milestones or own["chart_milestones" if space == "chart" else "projected_milestones"]
+        planner.grow(milestones=n, seconds=build_seconds, expand=own.get("expand", 0.0))
+        planner.settings = dict(seconds=float(own.get("seconds", 10.0)),
+                                simplify=float(own.get("simplify", 0.0) if simplify is None else simplify),
+                                shorten=own.get("shortcut", True))
+        return planner
+
+    def plan(self, query, seconds=None):
+        """One query of `problem.queries()` (start, goal and, for the bridges, start_target and goal_target) with
+        the settings of `for_problem` (seconds: the time limit, default the problem's): a `PlanResult`."""
+        s = getattr(self, "settings", None)
+        if s is None:
+            raise ValueError("plan() answers with a problem's settings: build the planner with "
+                             "OMPLPlanner.for_problem(problem, model)")
+        targets = (query["start_target"], query["goal_target"]) if self.bridge is not None else None
+        return self.solve(query["start"], query["goal"], seconds=s["seconds"] if seconds is None else seconds,
+                          simplify=s["simplify"], shorten=s["shorten"], targets=targets)
+
     # ------------------------------------------------------------------------------------------ states
     def _allocate(self, si):
         s = _classes(self.ob)[1](si, self)

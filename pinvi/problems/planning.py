@@ -250,7 +250,9 @@ class PlanningProblem(Problem):
     (`valid`, also what `success` reports), the checking resolution, the equality constraint of OMPL's projected
     space, the constraint-only problem the IK projection climbs (`constraint_problem`), whether roadmap edges
     project their intermediate points (`project_edges`), the query set, and the settings pinvi plans it with
-    (`planner`: milestones of the roadmap grown once from the mixture for the PRM on the constraint set
+    (`planner`, read by `pinvi.planning.ompl.OMPLPlanner.for_problem`: the space OMPL's PRM plans on with pinvi's
+    samples ("space": "chart", the constraint set itself, or "projected"), the query time limit of benchmarks.md
+    ("seconds"), milestones of the roadmap grown once from the mixture for the PRM on the constraint set
     ("chart_milestones") and on OMPL's projected space ("projected_milestones"), the share of that build given to
     OMPL's roadmap expansion ("expand", `OMPLPlanner.grow`), seconds of OMPL's path simplifier
     on each solution before pinvi's shortcut ("simplify"), optionally that shortcut's passes and random tries
@@ -265,8 +267,8 @@ class PlanningProblem(Problem):
     query_name: str = ""
     query_keys: tuple = ("x_start", "x_goal")
     terms_for_recheck: dict = field(default_factory=dict)
-    planner: dict = field(default_factory=lambda: dict(chart_milestones=1000, projected_milestones=300, expand=0.0,
-                                                       simplify=0.0))
+    planner: dict = field(default_factory=lambda: dict(space="chart", seconds=10.0, chart_milestones=1000,
+                                                       projected_milestones=300, expand=0.0, simplify=0.0))
 
     def valid(self, X, all_checks=False):
         """(ok (N,), {check: (N,) bool}): the benchmark's validity of chart points (hard, state by state)."""
@@ -335,7 +337,8 @@ def planning_panda():
                            recipe=planning_panda_recipe(), resolution=0.05, validity=validity, constraint=constraint,
                            constraint_problem=cproblem, query_name="panda", query_keys=("q_start", "q_goal"),
                            terms_for_recheck=recheck,
-                           planner=dict(chart_milestones=1000, projected_milestones=300, expand=0.0, simplify=0.0))
+                           planner=dict(space="chart", seconds=10.0, chart_milestones=1000, projected_milestones=300,
+                                        expand=0.0, simplify=0.0))
 
 
 def talos_planning_box(r):
@@ -404,7 +407,8 @@ def planning_talos():
                            terms_for_recheck=recheck,
                            # a third of the build expands the roadmap (median path 12 -> 5); bridges for the starts
                            # under the plate that no milestone reaches
-                           planner=dict(chart_milestones=1500, projected_milestones=300, expand=1 / 3, simplify=1.0,
+                           planner=dict(space="projected", seconds=30.0, chart_milestones=1500,
+                                        projected_milestones=300, expand=1 / 3, simplify=1.0,
                                         shortcut=dict(passes=4, tries=100),
                                         bridge=dict(term="workspace", std=0.03, draws=512, candidates=60, after=5.0,
                                                     retreat=(0.05, 0.1, 0.15))))

@@ -83,6 +83,10 @@ def test_interpolate_and_densify():
     assert np.max(np.abs(np.diff(P, axis=0))) <= 0.05 + 1e-12 and len(P) == 8          # ⌈0.33/0.05⌉ = 7 steps
     D = densify(np.stack([a, b, a]), 0.05)
     assert len(D) == 15 and np.allclose(D[7], b)
+    a, b = np.array([2.610434542726609, 0.0]), np.array([-1.401605437600255, 1.0])    # a + (b − a) ≠ b here
+    assert a[0] + (b[0] - a[0]) != b[0]
+    P = interpolate(a, b, 0.05)
+    assert np.array_equal(P[0], a) and np.array_equal(P[-1], b)       # bit for bit: b may sit on a joint limit
 
 
 def test_queries_valid_and_straight_lines_not(panda):
@@ -143,7 +147,8 @@ def test_frame_axis_jacobian(panda):
 # ------------------------------------------------------------------------------------------ roadmap
 def test_validity_does_not_depend_on_the_states_checked_before():
     """States within GJK's tolerance of contact (found by bisection along straight lines of planning-talos queries)
-    get the same collision answer whatever was checked before them (coal's warm start made 4 of 56 flip)."""
+    get the same collision answer whatever was checked before them (coal's warm start made 4 of 56 flip) and in
+    whatever batch (the batch chart map rounds differently from Pinocchio's integrate)."""
     p = planning_talos()
     qs = p.queries()
     rng = np.random.default_rng(0)
@@ -159,9 +164,9 @@ def test_validity_does_not_depend_on_the_states_checked_before():
                     lo = m
                 else:
                     hi = m
-            for x in (lo, hi):
-                seen = {bool(p.valid(np.vstack([P[rng.integers(len(P), size=3)], x[None]]), all_checks=True)[1]
-                             ["collision"][-1]) for _ in range(8)}
+            for x in (lo, hi):                         # after other states, in small and large batches, alone
+                seen = {bool(p.valid(np.vstack([P[rng.integers(len(P), size=n)], x[None]]), all_checks=True)[1]
+                             ["collision"][-1]) for _ in range(4) for n in (3, 15)}
                 seen.add(bool(p.valid(x[None], all_checks=True)[1]["collision"][0]))
                 answers.append(len(seen))
     assert len(answers) > 40 and max(answers) == 1, f"{sum(a > 1 for a in answers)} of {len(answers)} flip"

@@ -57,11 +57,13 @@ def path_length(path):
 
 
 def interpolate(a, b, resolution):
-    """Straight line a → b in the chart, both ends included, no coordinate changing by more than `resolution`
-    between consecutive points: (n + 1, D) with n = ⌈max|b − a| / resolution⌉."""
+    """Straight line a → b in the chart, both ends included (bit for bit), no coordinate changing by more than
+    `resolution` between consecutive points: (n + 1, D) with n = ⌈max|b − a| / resolution⌉."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution - 1e-12)))
-    return a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
+    P = a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
+    P[-1] = b                       # exactly: a + (b − a) can round past b (an endpoint at a joint limit left the box)
+    return P
 
 
 def densify(path, resolution):

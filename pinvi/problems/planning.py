@@ -162,9 +162,12 @@ class PathValidity:
         rows = range(N) if all_checks else np.flatnonzero(per["box"]).tolist()
         if not len(rows):
             return per["box"].copy(), per
-        model, data = self.robot.model, self.data
-        Q = self.robot.to_q(X[list(rows)])
-        for q, n in zip(Q, rows):
+        model, data, q_ref = self.robot.model, self.data, self.robot.q_ref
+        for n in rows:
+            # state by state through Pinocchio's integrate, whatever the batch: `Robot.to_q` takes a NumPy formula
+            # for large batches that rounds differently, and a state within GJK's tolerance of contact then had
+            # another answer alone than inside a path
+            q = pin.integrate(model, q_ref, X[n])
             if self.com:
                 pin.centerOfMass(model, data, q, False)                # forward kinematics and the CoM
             else:

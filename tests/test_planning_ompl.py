@@ -165,15 +165,51 @@ def test_endpoint_bridge_through_a_retreat(panda, panda_model, monkeypatch):
     rc = Recheck(panda)
     rc.path(r.path, q["start"], q["goal"])
     tcp = panda.robot.frame_id("panda_hand_tcp")
-    for x, y, R in seen:
-        assert len(R) > 0 and rc.states(R).all()
+    for x, y, pairs in seen:
+        assert len(pairs) > 0
+        R, Y = np.array([r for r, _ in pairs]), np.array([t for _, t in pairs])
+        assert rc.states(R).all()
         data = panda.robot.model.createData()
-        for v in R:                                          # the gripper moved by one of the offsets ±s e_i
+        for v, t in zip(R, Y):                               # the gripper moved by one of the offsets ±s e_i
             pin.framesForwardKinematics(panda.robot.model, data, panda.robot.to_q(v[None])[0])
             shift = np.abs(data.oMf[tcp].translation[:2] - y)
             assert min(abs(shift.max() - s) for s in bridge["retreat"]) < 0.01 and shift.min() < 0.01, shift
+            assert np.linalg.norm(data.oMf[tcp].translation[:2] - t) < 0.01         # ... to the target it reports
         d = np.linalg.norm(R - x, axis=1)
         assert np.all(np.diff(d) >= 0)                       # nearest first
+
+
+def test_endpoint_bridge_through_a_retreat_then_a_product_draw(panda, panda_model, monkeypatch):
+    """When neither the endpoint nor its retreats reach a milestone and no product draw at the endpoint's target
+    helps (all forced here), a product draw at a retreat's target, from that retreat, bridges it; re-checked."""
+    bridge = dict(term="workspace", std=0.1, draws=64, candidates=40, after=0.0, retreat=(0.03, 0.06))
+    planner = pompl.OMPLPlanner(panda, "PRM", "chart", "pinvi", model=panda_model, seed=0, bridge=bridge)
+    planner.grow(milestones=150, seconds=60)
+    q = panda.queries()[3]
+    ends, retreat_states, used = [q["start"], q["goal"]], [], []
+    real_retreats, real_reach, real_through = planner._retreats, planner._reach, planner._through_draws
+
+    def retreats(x, y):
+        R = real_retreats(x, y)
+        retreat_states.extend(r for r, _ in R)
+        return R
+
+    def reach(x, V, k):
+        return None if any(np.array_equal(x, e) for e in ends + retreat_states) else real_reach(x, V, k)
+
+    def through(s, y, V, k, candidates, deadline):
+        if any(np.array_equal(s, e) for e in ends):
+            return None
+        used.append(s)
+        return real_through(s, y, V, k, candidates, deadline)
+
+    for name, f in (("_retreats", retreats), ("_reach", reach), ("_through_draws", through)):
+        monkeypatch.setattr(planner, name, f)
+    r = planner.solve(q["start"], q["goal"], seconds=20, targets=(q["start_target"][:2], q["goal_target"][:2]))
+    assert r.info["bridged"] == ["retreat+product", "retreat+product"], r.reason
+    assert used and all(any(np.array_equal(u, v) for v in retreat_states) for u in used)
+    assert r.solved and r.info["valid"], r.reason
+    Recheck(panda).path(r.path, q["start"], q["goal"])
 
 
 def test_milestones_of_the_largest_component(panda, panda_model):

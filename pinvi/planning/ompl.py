@@ -421,9 +421,10 @@ class OMPLPlanner:
         return None
 
     def _retreats(self, x, y):
-        """The endpoint's retreats (module docstring), nearest first: IK solutions from x, pulled towards it, with the
-        bridge term at y + d for the offsets d = ±s e_i (s in bridge["retreat"], σ = min s / 10), projected onto the
-        manifold on a projected space, valid, and reached from x by a checked motion."""
+        """The endpoint's retreats (module docstring), nearest first, as (state, its target y + d): IK solutions from
+        x, pulled towards it, with the bridge term at y + d for the offsets d = ±s e_i (s in bridge["retreat"],
+        σ = min s / 10), projected onto the manifold on a projected space, valid, and reached from x by a checked
+        motion."""
         b = self.bridge
         if self._retreat_target is None:
             t = next(t for t in self.problem.target.terms if t.name == b["term"])
@@ -438,36 +439,59 @@ class OMPLPlanner:
         D = np.concatenate([s * np.concatenate([np.eye(m), -np.eye(m)]) for s in b["retreat"]])
         X0 = np.repeat(x[None], len(D), axis=0)
         R = solve_ik(self._retreat_target, X0, y=y[None] + D, max_iters=60, checks=False, prior=(X0, 1.0)).X
-        R = self._valid_draws(R)
-        return [r for r in R[np.argsort(np.linalg.norm(R - x, axis=1))]
-                if self.motion.checkMotion(self._state(x), self._state(r))]
+        ok = np.ones(len(R), bool)
+        if self.space_name == "projected":                  # onto the manifold (a failed projection is dropped)
+            R = np.ascontiguousarray(R, dtype=float)
+            for i in range(len(R)):
+                v = R[i].copy()
+                ok[i] = bool(self.constraint.project(v))
+                R[i] = v
+        ok &= self.problem.valid(R)[0]
+        self.counts["checked"] += len(R)
+        order = [i for i in np.argsort(np.linalg.norm(R - x, axis=1)) if ok[i]]
+        return [(R[i], y + D[i]) for i in order if self.motion.checkMotion(self._state(x), self._state(R[i]))]
+
+    def _through_draws(self, s, y, V, k, candidates, deadline):
+        """(draw, milestone) for a state s: a draw of the product at y that s reaches and that reaches a milestone of V
+        (the `candidates` draws nearest to s tried), else None."""
+        b = self.bridge
+        if self._product is None:
+            self._product = LinearisedProduct(self.model, self.problem.target, b["term"], b["std"])
+        D = self._valid_draws(self._product.sample(np.repeat(y[None], int(b["draws"]), axis=0), self.rng))
+        for j in np.argsort(np.linalg.norm(D - s, axis=1))[:int(candidates)]:
+            if time.perf_counter() > deadline:
+                return None
+            if self.motion.checkMotion(self._state(s), self._state(D[j])):
+                v = self._reach(D[j], V, k)
+                if v is not None:
+                    return D[j], v
+        return None
 
     def _bridge_end(self, x, y, V, deadline):
         """(path [x, ..., milestone], how): x's own nearest reachable milestone ("direct"), else one a retreat of x
         reaches ("retreat"), else one through a draw of the product of the mixture with the task objective at y
-        ("product"; module docstring); (None, None) if none is found before `deadline`."""
+        ("product"; module docstring), else through a draw of the product at a retreat's target, from that retreat
+        ("retreat+product": the nearest six retreats, a quarter of the candidates each); (None, None) if none is
+        found before `deadline`."""
         b, k = self.bridge, self.planner.getMaxNearestNeighbors()
         v = self._reach(x, V, k)
         if v is not None:
             return [x, v], "direct"
         y = np.asarray(y, float).reshape(-1)
-        if b.get("retreat"):
-            for r in self._retreats(x, y):
-                if time.perf_counter() > deadline:
-                    return None, None
-                v = self._reach(r, V, k)
-                if v is not None:
-                    return [x, r, v], "retreat"
-        if self._product is None:
-            self._product = LinearisedProduct(self.model, self.problem.target, b["term"], b["std"])
-        D = self._valid_draws(self._product.sample(np.repeat(y[None], int(b["draws"]), axis=0), self.rng))
-        for j in np.argsort(np.linalg.norm(D - x, axis=1))[:int(b["candidates"])]:
+        R = self._retreats(x, y) if b.get("retreat") else []
+        for r, _ in R:
             if time.perf_counter() > deadline:
                 return None, None
-            if self.motion.checkMotion(self._state(x), self._state(D[j])):
-                v = self._reach(D[j], V, k)
-                if v is not None:
-                    return [x, D[j], v], "product"
+            v = self._reach(r, V, k)
+            if v is not None:
+                return [x, r, v], "retreat"
+        hit = self._through_draws(x, y, V, k, b["candidates"], deadline)
+        if hit is not None:
+            return [x, *hit], "product"
+        for r, yr in R[:6]:
+            hit = self._through_draws(r, yr, V, k, max(1, int(b["candidates"]) // 4), deadline)
+            if hit is not None:
+                return [x, r, *hit], "retreat+product"
         return None, None
 
     def solve(self, start, goal, seconds=10.0, simplify=0.0, shorten=False, targets=None):
@@ -521,6 +545,7 @@ class OMPLPlanner:
                          reason="" if exact else f"OMPL: {status.asString()} within {seconds:g} s" + "".join(
                              f"; the {w} reaches no milestone, directly, " + ("through a retreat, " if self.bridge.get("retreat") else "")
                              + f"or through {self.bridge['draws']} product draws"
+                             + (" (also from its retreats)" if self.bridge.get("retreat") else "")
                              for w, b in zip(("start", "goal"), bridged) if b is None),
                          checked=self.counts["checked"] - before["checked"],
                          projections=self.counts["projections"] - before["projections"])

@@ -32,7 +32,8 @@ few centimetres); else through draws of the product of the mixture with the quer
 task objective at that endpoint, q(x) · N(y | T(x), σ²) (`pinvi.inference.warmstart.LinearisedProduct`: T the
 problem's term `bridge["term"]`, e.g. the gripper position, y the query's target): configurations that put the
 gripper where the endpoint has it but are typical of q elsewhere, so they often reach both the endpoint and the
-roadmap. A bridge is x → (retreat or draw →) milestone, every motion checked by the motion validator; the PRM then connects
+roadmap; last, draws of the product at a retreat's target, from that retreat. A bridge is x → (retreat and/or
+draw →) milestone, every motion checked by the motion validator; the PRM then connects
 the two milestones, and the path is bridge + roadmap path + bridge (every state re-checked).
 
 Counts per query: `projections` = calls of the constraint's projection (OMPL's Newton projection, for sampling,

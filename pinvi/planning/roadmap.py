@@ -84,14 +84,15 @@ def project_points(problem, X, iters=20):
     return res.X, res.evaluations
 
 
-def _valid_in_order(problem, X, chunk=8):
-    """All rows of X valid? Rows are visited in a coarse-to-fine order (every chunk-th first) and the check stops at
-    the first invalid row: (ok, states checked)."""
+def _valid_in_order(problem, X, chunk=8, batch=4):
+    """All rows of X valid? Rows are visited in a coarse-to-fine order (every chunk-th first), `batch` at a time (the
+    validity is state by state, so a small batch costs little more per state and a failing edge stops early;
+    `benchmarks/planning_checks.py`), and the check stops at the first invalid batch: (ok, states checked)."""
     n = len(X)
     order = np.concatenate([np.arange(s, n, chunk) for s in range(chunk)]) if n > chunk else np.arange(n)
     checked = 0
-    for i in range(0, n, 4 * chunk):
-        rows = order[i:i + 4 * chunk]
+    for i in range(0, n, batch):
+        rows = order[i:i + batch]
         ok, _ = problem.valid(X[rows])
         checked += len(rows)
         if not np.all(ok):

@@ -222,6 +222,7 @@ class OMPLPlanner:
                 self.planner.setMaxNearestNeighbors(int(neighbours))
         self.setup.setPlanner(self.planner)
         self.grown = {"seconds": 0.0, "milestones": 0, "projections": 0, "checked": 0, "drawn": 0}
+        self.settings = None                                   # the problem's query settings (`for_problem`)
 
     @classmethod
     def for_problem(cls, problem, model, space=None, seed=0, milestones=None, simplify=None, build_seconds=600.0):
@@ -242,7 +243,7 @@ class OMPLPlanner:
     def plan(self, query, seconds=None):
         """One query of `problem.queries()` (start, goal and, for the bridges, start_target and goal_target) with
         the settings of `for_problem` (seconds: the time limit, default the problem's): a `PlanResult`."""
-        s = getattr(self, "settings", None)
+        s = self.settings
         if s is None:
             raise ValueError("plan() answers with a problem's settings: build the planner with "
                              "OMPLPlanner.for_problem(problem, model)")
@@ -299,20 +300,22 @@ class OMPLPlanner:
         self.counts["drawn"] += len(X)
         self.buffer = self._valid_draws(X)
 
+    def _valid_rows(self, X):
+        """(X, ok): the states X, each projected onto the manifold first on a projected space, and which of them
+        projected and are valid (the projected ones counted as checked)."""
+        X = np.array(X, dtype=float).reshape(-1, self.problem.dim)          # a copy, projected row by row in place
+        ok = np.ones(len(X), bool)
+        if self.space_name == "projected":
+            ok = np.array([bool(self.constraint.project(x)) for x in X], bool).reshape(-1)
+        if ok.any():
+            self.counts["checked"] += int(ok.sum())
+            ok[ok] = self.problem.valid(X[ok])[0]
+        return X, ok
+
     def _valid_draws(self, X):
         """The draws X that are valid, each projected onto the manifold first on a projected space (counted)."""
-        if self.space_name == "projected":
-            out = []
-            for x in X:
-                v = np.ascontiguousarray(x, dtype=float)
-                if self.constraint.project(v):
-                    out.append(v)
-            X = np.array(out).reshape(-1, self.problem.dim)
-        if len(X):
-            ok, _ = self.problem.valid(X)
-            self.counts["checked"] += len(X)
-            X = X[ok]
-        return X
+        X, ok = self._valid_rows(X)
+        return X[ok]
 
     # ------------------------------------------------------------------------------------------ planning
     def grow(self, seconds=None, milestones=None, expand=0.0):
@@ -440,15 +443,7 @@ class OMPLPlanner:
         D = np.concatenate([s * np.concatenate([np.eye(m), -np.eye(m)]) for s in b["retreat"]])
         X0 = np.repeat(x[None], len(D), axis=0)
         R = solve_ik(self._retreat_target, X0, y=y[None] + D, max_iters=60, checks=False, prior=(X0, 1.0)).X
-        ok = np.ones(len(R), bool)
-        if self.space_name == "projected":                  # onto the manifold (a failed projection is dropped)
-            R = np.ascontiguousarray(R, dtype=float)
-            for i in range(len(R)):
-                v = R[i].copy()
-                ok[i] = bool(self.constraint.project(v))
-                R[i] = v
-        ok &= self.problem.valid(R)[0]
-        self.counts["checked"] += len(R)
+        R, ok = self._valid_rows(R)
         order = [i for i in np.argsort(np.linalg.norm(R - x, axis=1)) if ok[i]]
         return [(R[i], y + D[i]) for i in order if self.motion.checkMotion(self._state(x), self._state(R[i]))]
 
@@ -494,6 +489,13 @@ class OMPLPlanner:
             if hit is not None:
                 return [x, r, *hit], "retreat+product"
         return None, None
+
+    def _routes(self):
+        """The bridges' routes tried, for a reason."""
+        n = self.bridge["draws"]
+        if self.bridge.get("retreat"):
+            return f"directly, through a retreat, or through {n} product draws (also from its retreats)"
+        return f"directly or through {n} product draws"
 
     def solve(self, start, goal, seconds=10.0, simplify=0.0, shorten=False, targets=None):
         """One query: a `PlanResult` with the densified path (None if OMPL found no exact solution in `seconds`),
@@ -544,9 +546,7 @@ class OMPLPlanner:
         seconds_used = time.perf_counter() - t0
         out = PlanResult(path=path, seconds=seconds_used,
                          reason="" if exact else f"OMPL: {status.asString()} within {seconds:g} s" + "".join(
-                             f"; the {w} reaches no milestone, directly, " + ("through a retreat, " if self.bridge.get("retreat") else "")
-                             + f"or through {self.bridge['draws']} product draws"
-                             + (" (also from its retreats)" if self.bridge.get("retreat") else "")
+                             f"; the {w} reaches no milestone, {self._routes()}"
                              for w, b in zip(("start", "goal"), bridged) if b is None),
                          checked=self.counts["checked"] - before["checked"],
                          projections=self.counts["projections"] - before["projections"])

@@ -117,6 +117,24 @@ def check_edge(problem, a, b, project=False, resolution=None):
     return (P if ok else None), checked, len(inner)
 
 
+def _greedy_pass(problem, P, candidates, project):
+    """One greedy pass of `shortcut`: (path, states checked, projections)."""
+    out, i, checked, projections = [P[:1]], 0, 0, 0
+    while i < len(P) - 1:
+        js = np.unique(np.linspace(i + 1, len(P) - 1, candidates).round().astype(int))[::-1]
+        for j in js:
+            if j == i + 1:
+                out.append(P[j:j + 1])
+                break
+            pts, c, pr = check_edge(problem, P[i], P[j], project)
+            checked, projections = checked + c, projections + pr
+            if pts is not None:
+                out.append(pts[1:])
+                break
+        i = int(j)
+    return np.concatenate(out), checked, projections
+
+
 def shortcut(problem, path, candidates=12, project=False, passes=1, tries=0, rng=None):
     """Shortening of a valid dense path. A greedy pass: from state i, the farthest of `candidates` later states
     (evenly spaced up to the end) that a checked straight edge reaches replaces the stretch in between; up to `passes`
@@ -128,20 +146,8 @@ def shortcut(problem, path, candidates=12, project=False, passes=1, tries=0, rng
     checked = projections = 0
     for _ in range(int(passes)):
         before = path_length(P)
-        out, i = [P[:1]], 0
-        while i < len(P) - 1:
-            js = np.unique(np.linspace(i + 1, len(P) - 1, candidates).round().astype(int))[::-1]
-            for j in js:
-                if j == i + 1:
-                    out.append(P[j:j + 1])
-                    break
-                pts, c, pr = check_edge(problem, P[i], P[j], project)
-                checked, projections = checked + c, projections + pr
-                if pts is not None:
-                    out.append(pts[1:])
-                    break
-            i = int(j)
-        P = np.concatenate(out)
+        P, c, pr = _greedy_pass(problem, P, candidates, project)
+        checked, projections = checked + c, projections + pr
         if path_length(P) > 0.99 * before:
             break
     rng = np.random.default_rng(rng)

@@ -555,7 +555,9 @@ class Robot:
         return lo, hi
 
     def to_q(self, X):
-        """q = integrate(q_ref, x) for a batch X (N, nv): (N, nq)."""
+        """q = integrate(q_ref, x) for a batch X (N, nv): (N, nq). A free-flyer base goes through Pinocchio's
+        `integrate` for up to 8 rows and a NumPy formula beyond, which can differ in the last bit: a decision that
+        must not depend on the batch (a state's validity) maps state by state, as `PathValidity` does."""
         X = check_batch("x", X, self.nv)
         if self._general or X.shape[0] <= 8:        # a few rows: Pinocchio's integrate (the NumPy one costs 0.3 ms)
             return np.array([pin.integrate(self.model, self.q_ref, x) for x in X]).reshape(-1, self.nq)

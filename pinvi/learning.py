@@ -18,7 +18,8 @@ ESS = (Σ w)² / Σ w² is reported, and q is refitted (a longer VI run) when ES
 Optionally q is replaced by a fresh fit every `refresh_every` iterations (`refresh`). The same draws give log Ĉ = log (1/M) Σ_i p̃(x_i)/q(x_i), hence the objective (the average log-likelihood)
 of every iteration. Each iteration alternates a warm-started VI update of q (`pinvi.inference.loop.run`,
 the one loop, with any rule and hooks) and an Adam step on θ (`pinvi.inference.adam.Adam`, a cosine step-size
-schedule). MAP: `priors` {name: prior} add (1/N) Σ log prior(θ) to the objective.
+schedule); θ̂ is the average of the last quarter of the iterates (`average`, Polyak–Ruppert: the steps' Monte-Carlo
+noise averaged out). MAP: `priors` {name: prior} add (1/N) Σ log prior(θ) to the objective.
 
 **Chains for high dimension** (`expectation="hmc"`). In high dimension a VI fit under-covers p and the weights
 degenerate (learn-talos, 34-D: ESS 2–20 of 10⁵), so the IS expectation carries q's shape into θ̂. Then q serves as
@@ -76,7 +77,8 @@ from pinvi.inference.rules import Adam as AdamRule
 __all__ = ["CONSTRAINTS", "Parameters", "NormalPrior", "LogNormalPrior", "DirichletPrior", "learn",
            "contrastive_divergence", "LearnResult", "HISTORY_KEYS", "LEARNED_FORMAT", "CHECKPOINT_FORMAT",
            "save_learned", "load_learned", "check_data", "log_normaliser", "held_out_log_likelihood",
-           "score_covariance", "standard_errors", "log_likelihood_ratio", "expected_scores", "theta_gradient", "tune_hmc", "Whitened",
+           "score_covariance", "standard_errors", "log_likelihood_ratio", "expected_scores", "theta_gradient", "tail_average",
+           "tune_hmc", "Whitened",
            "whitening", "hmc_moves", "hmc_draws"]
 
 CONSTRAINTS = ("real", "positive", "unit", "simplex")
@@ -871,7 +873,8 @@ class LearnResult:
     stopped: str = None
     model: object = None
     settings: dict = field(default_factory=dict)
-    chains: np.ndarray = None        # the final states of the chains (expectation="hmc"): draws of p(· | θ̂)
+    chains: np.ndarray = None        # the final states of the chains (expectation="hmc"): draws of p(· | last)
+    last: dict = None                # θ after the final step (`values` is the average of the last iterates)
 
     def save(self, path, metadata=None):
         """The learned parameters with the target's description (`save_learned`)."""
@@ -928,7 +931,26 @@ def _data_hash(X):
     return hashlib.sha1(np.ascontiguousarray(X).tobytes()).hexdigest()[:16]
 
 
-def _optimise(method, parameters, X, estimator, *, iterations, lr, decay, priors, seed, seconds, progress,
+def _check_average(average):
+    if isinstance(average, (bool, np.bool_)) or not isinstance(average, (int, float, np.integer, np.floating)) \
+            or not 0.0 <= float(average) < 1.0:
+        raise ValueError(f"average must be a fraction in [0, 1) of the iterations (0: the last iterate), got "
+                         f"{average!r}")
+    return float(average)
+
+
+def tail_average(parameters, history, last, k):
+    """The mean, in free coordinates φ, of the last k iterates: the history's θ rows (θ before each iteration's
+    step) after the first len − (k − 1), and `last` (θ after the final step). Polyak–Ruppert (suffix) averaging:
+    the stochastic-approximation noise of the final iterate averaged out (k = 1: `last`)."""
+    cols = parameters.columns()
+    H = np.array([history[c] for c in cols], float).T
+    rows = [parameters.unflat(h) for h in H[max(len(H) - (int(k) - 1), 0):]] if k > 1 else []
+    free = [parameters.free(v) for v in rows + [last]]
+    return parameters.from_free({n: np.mean([f[n] for f in free], axis=0) for n in parameters.names})
+
+
+def _optimise(method, parameters, X, estimator, *, iterations, lr, decay, average, priors, seed, seconds, progress,
               progress_every, out, checkpoint, checkpoint_every, resume, label, settings):
     """The θ loop shared by `learn` and `contrastive_divergence`."""
     out = out or sys.stderr
@@ -1020,10 +1042,15 @@ def _optimise(method, parameters, X, estimator, *, iterations, lr, decay, priors
         raise
     save()
     chains = getattr(estimator, "X", None)
-    return LearnResult(method, parameters, parameters.values(), initial, history, it, evaluations,
+    last = parameters.values()
+    k = int(np.ceil(average * iterations)) if status == "completed" else 1
+    values = tail_average(parameters, history, last, k) if k > 1 else last
+    parameters.set(values)
+    return LearnResult(method, parameters, values, initial, history, it, evaluations,
                        time.perf_counter() - t0, status, stopped, getattr(estimator, "q", None),
-                       {**settings, "lr": lr, "decay": decay, "iterations": iterations, "seed": _plain(seed),
-                        "priors": sorted(priors)}, None if chains is None else chains.copy())
+                       {**settings, "lr": lr, "decay": decay, "average": average, "averaged_iterates": k,
+                        "iterations": iterations, "seed": _plain(seed), "priors": sorted(priors)},
+                       None if chains is None else chains.copy(), last)
 
 
 def _resume(path, signature, opt, rng, estimator, parameters, history):
@@ -1053,7 +1080,7 @@ def _prepare(target, data, parameters, initial, priors):
 
 
 # ------------------------------------------------------------------------------------------ the methods
-def learn(target, data, parameters, q, *, iterations=200, lr=0.02, decay=0.1, samples=2000, q_steps=5, rule=None,
+def learn(target, data, parameters, q, *, iterations=200, lr=0.02, decay=0.1, average=0.25, samples=2000, q_steps=5, rule=None,
           hooks=(), refit_ess=0.05, refit_steps=100, refresh=None, refresh_every=None, expectation="importance",
           chains=128, hmc_steps=2, n_leapfrog=16, burn_in=50, rewhiten_every=25, q_moves=True, priors=None,
           initial=None, seed=0, seconds=None, progress=True, progress_every=5.0, out=None, checkpoint=None,
@@ -1064,8 +1091,10 @@ def learn(target, data, parameters, q, *, iterations=200, lr=0.02, decay=0.1, sa
 
     parameters: a `Parameters` or its names (list or {name: constraint}); q: a Gaussian or banana mixture fitted to
     p̃(· | θ₀); iterations: θ steps; lr: Adam's step size on the free coordinates (a number or {name: lr});
-    decay: final multiplier of the cosine schedule (None: constant); samples: importance draws of q per iteration;
-    q_steps: VI steps of q per iteration (`rule`, default natural-gradient iBLR steps for full-covariance Gaussian
+    decay: final multiplier of the cosine schedule (None: constant); average: θ̂ is the mean (in free coordinates)
+    of the last ⌈average · iterations⌉ iterates (`tail_average`; 0: the last iterate; a run stopped early by the
+    budget or a non-finite gradient returns its last iterate), `result.last` the last iterate; samples: importance
+    draws of q per iteration; q_steps: VI steps of q per iteration (`rule`, default natural-gradient iBLR steps for full-covariance Gaussian
     mixtures, Adam otherwise; `hooks` as for `pinvi.inference.loop.run`); refit_ess, refit_steps: when ESS/samples
     falls below refit_ess, q takes refit_steps more VI steps and the draws are redrawn (once per iteration);
     refresh, refresh_every: every refresh_every iterations q is replaced by refresh(target, iteration) (a mixture,
@@ -1084,14 +1113,17 @@ def learn(target, data, parameters, q, *, iterations=200, lr=0.02, decay=0.1, sa
     chains' states). In high dimension a VI fit under-covers p and its importance weights degenerate (learn-talos:
     ESS 2–20 of 10⁵ draws, E_q[score] far from E_p), so IS puts q's bias into θ̂; the chains remove it (they
     leave p(· | θ) invariant) at the price of the usual stochastic-approximation noise, which the decaying steps
-    damp but do not remove (learn-talos, 128 chains: θ̂ wanders by about one standard error before the decay).
-    `result.chains` holds the final states (draws of p(· | θ̂) for the standard errors). The history's log_z, ess
+    damp but do not remove (learn-talos, 128 chains: θ̂ wanders by about one standard error before the decay, and
+    by 0.2–0.35 of one over the last 100 iterations after it: the tail average removes most of that).
+    `result.chains` holds the final states (draws of p(· | θ) at the last iterate, within the noise of θ̂: warm
+    them up at θ̂ before using them as its draws, as `hmc_draws` does). The history's log_z, ess
     and objective then come from the `chains` proposals of q alone (a diagnostic of q: with degenerate weights
     the objective is not the log-likelihood; use `held_out_log_likelihood`); q_accept is the share of independence
     moves taken (learn-talos: 0 — there the chains are moved by HMC alone), accept HMC's.
     """
     parameters, X, priors = _prepare(target, data, parameters, initial, priors)
     iterations = _positive_int("iterations", iterations)
+    average = _check_average(average)
     samples = _positive_int("samples", samples)
     q_steps = _positive_int("q_steps", q_steps, zero=True)
     refit_steps = _positive_int("refit_steps", refit_steps, zero=True)
@@ -1126,7 +1158,8 @@ def learn(target, data, parameters, q, *, iterations=200, lr=0.02, decay=0.1, sa
                         rewhiten_every=rewhiten_every, q_moves=bool(q_moves))
     else:
         raise ValueError(f"expectation must be 'importance' or 'hmc', got {expectation!r}")
-    return _optimise("pinvi", parameters, X, estimator, iterations=iterations, lr=lr, decay=decay, priors=priors,
+    return _optimise("pinvi", parameters, X, estimator, iterations=iterations, lr=lr, decay=decay, average=average,
+                     priors=priors,
                      seed=seed, seconds=seconds, progress=progress, progress_every=progress_every, out=out,
                      checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume, label=label,
                      settings=settings)
@@ -1143,7 +1176,7 @@ def tune_hmc(target, X, n_leapfrog=10, n_chains=16, warmup=200, seed=0):
 
 
 def contrastive_divergence(target, data, parameters, *, k=1, persistent=False, iterations=200, lr=0.02, decay=0.1,
-                           n_leapfrog=10, step_size=None, inv_mass=None, tune=200, priors=None, initial=None, seed=0,
+                           average=0.25, n_leapfrog=10, step_size=None, inv_mass=None, tune=200, priors=None, initial=None, seed=0,
                            seconds=None, progress=True, progress_every=5.0, out=None, checkpoint=None,
                            checkpoint_every=25, resume=False, label=None):
     """The CD-k baseline (PCD with `persistent`): E_p replaced by the end points of k HMC transitions
@@ -1152,6 +1185,7 @@ def contrastive_divergence(target, data, parameters, *, k=1, persistent=False, i
     counted in the evaluations). Other arguments as for `learn`; `result.model` is None."""
     parameters, X, priors = _prepare(target, data, parameters, initial, priors)
     iterations = _positive_int("iterations", iterations)
+    average = _check_average(average)
     k = _positive_int("k", k)
     n_leapfrog = _positive_int("n_leapfrog", n_leapfrog)
     checkpoint_every = _positive_int("checkpoint_every", checkpoint_every)
@@ -1165,7 +1199,8 @@ def contrastive_divergence(target, data, parameters, *, k=1, persistent=False, i
     name = estimator.name
     settings = {"k": k, "persistent": bool(persistent), "n_leapfrog": n_leapfrog, "step_size": float(step_size),
                 "tune_evaluations": tune_evals}
-    res = _optimise(name, parameters, X, estimator, iterations=iterations, lr=lr, decay=decay, priors=priors,
+    res = _optimise(name, parameters, X, estimator, iterations=iterations, lr=lr, decay=decay, average=average,
+                    priors=priors,
                     seed=seed, seconds=seconds, progress=progress, progress_every=progress_every, out=out,
                     checkpoint=checkpoint, checkpoint_every=checkpoint_every, resume=resume,
                     label=label or f"pinvi {name}", settings=settings)

@@ -3,6 +3,7 @@
     python scripts/learning.py                         # the full study: learn-planar and learn-talos
     python scripts/learning.py --quick --out DIR       # CI size (both problems, small), about a minute
     python scripts/learning.py --problems learn-planar --seed 1
+    python scripts/learning.py --coverage [--replications A:B]   # learn-talos: z over disjoint demonstration sets
 
 learn-planar (three goals with unequal masses; goal positions, mixing weights and width unknown), from 50, 200 and
 1000 exact demonstrations: pinvi-learn (`pinvi.learning.learn`: warm-started VI updates of a mixture q and Adam
@@ -22,6 +23,13 @@ p(· | θ̂), `pinvi.learning.hmc_draws`; by IS with q for comparison); the held
 of 1000 further draws against Gaussian mixtures fitted directly to the same demonstrations by EM
 (`pinvi.inference.starts.weighted_em`; K ∈ {1, 2, 3, 5} × covariance regularisations, the best on the held-out
 set itself, which favours the baseline).
+
+Coverage (`--coverage`, learn-talos, pinvi): are the standard errors calibrated? The same learner and standard
+errors on disjoint sets of the held-out draws (8 sets of 50, 3 of 200; the held-out log-likelihood is not computed
+there), each a replication of the acceptance "every learned parameter within two standard errors": per parameter the
+share of |z| ≤ 2 (0.954 if calibrated) and the mean z² (1); also the learner's Monte-Carlo noise (the spread of θ
+over its last 100 iterations, in SE) and z of its last iterate instead of the tail average θ̂. `--replications A:B` runs replications A to B − 1 (processes in parallel share OUT/coverage/, one JSON
+file per replication, reused when present); the table (coverage.csv/.md) is written once all are there.
 
 Fits (the q of every θ) use `pinvi.solve` with the problem's recipe. The demonstrations are cached in
 OUT/data/ (reused when the settings match). Outputs in --out (default results/learning): planar.csv/.md,
@@ -44,7 +52,7 @@ import _common as C  # noqa: E402
 
 from pinvi import solve  # noqa: E402
 from pinvi.distributions import GaussianMixture  # noqa: E402
-from pinvi.files import read_npz, save_npz  # noqa: E402
+from pinvi.files import atomic_write_text, read_npz, save_npz  # noqa: E402
 from pinvi.inference.starts import weighted_em  # noqa: E402
 from pinvi.learning import (Parameters, contrastive_divergence, held_out_log_likelihood, hmc_draws,  # noqa: E402
                             learn, log_likelihood_ratio, standard_errors)
@@ -61,7 +69,7 @@ FULL = dict(
     planar_learn=LEARN_PLANAR_SETTINGS, talos_learn=LEARN_TALOS_SETTINGS,     # the problems' own (info["learning"])
     talos_se=dict(chains=128, draws=300, warmup=100, n_leapfrog=16, metric=10_000),
     cd=dict(k=1, n_leapfrog=5, tune=200), hmc=dict(chains=32, n_leapfrog=16, warmup=500, pilot=1000, draws=4000),
-    gmm_components=[1, 2, 3, 5], gmm_reg=[1e-4, 1e-3, 1e-2, 3e-2, 1e-1])
+    gmm_components=[1, 2, 3, 5], gmm_reg=[1e-4, 1e-3, 1e-2, 3e-2, 1e-1], coverage={50: 8, 200: 3})
 QUICK = dict(
     seed=0, planar_sizes=[50], talos_sizes=[50], held_out=200, pool=10_000, n_is=5_000,
     planar_q=dict(components=16, evaluations=25_000, starts=128, climb_steps=40),
@@ -71,9 +79,9 @@ QUICK = dict(
                       refresh_every=20),
     talos_learn=dict(iterations=10, lr=0.05, q_steps=1, expectation="hmc", chains=8, hmc_steps=1, n_leapfrog=4,
                      burn_in=5, rewhiten_every=5),
-    talos_se=dict(chains=8, draws=20, warmup=10, n_leapfrog=4, metric=500),
+    talos_se=dict(chains=8, draws=20, warmup=20, n_leapfrog=4, metric=500),
     cd=dict(k=1, n_leapfrog=5, tune=60), hmc=dict(chains=8, n_leapfrog=8, warmup=40, pilot=20, draws=40, extend=0, thin=1),
-    gmm_components=[1, 2], gmm_reg=[1e-3, 1e-2])
+    gmm_components=[1, 2], gmm_reg=[1e-3, 1e-2], coverage={20: 2})
 
 
 def parser():
@@ -85,6 +93,10 @@ def parser():
     ap.add_argument("--problems", nargs="+", choices=PROBLEMS, default=list(PROBLEMS))
     ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     ap.add_argument("--verbose", action="store_true", help="the fits' and learners' progress lines")
+    ap.add_argument("--coverage", action="store_true",
+                    help="learn-talos only: the coverage study on disjoint sets of the held-out draws")
+    ap.add_argument("--replications", default=None, metavar="A:B",
+                    help="with --coverage: run replications A to B − 1 only (default all)")
     return ap
 
 
@@ -387,6 +399,119 @@ def talos_study(cfg, methods, out, verbose):
     return rows, data, ll_true
 
 
+# ------------------------------------------------------------------------------------------ coverage
+def coverage_specs(cfg):
+    """The replications of the coverage study: (n, r, rows of the held-out draws), disjoint, in order of size."""
+    specs, start = [], 0
+    for n, reps in sorted((int(k), int(v)) for k, v in cfg["coverage"].items()):
+        for r in range(reps):
+            specs.append((n, r, slice(start, start + n)))
+            start += n
+    if start > cfg["held_out"]:
+        raise ValueError(f"the coverage replications need {start} held-out draws; there are {cfg['held_out']}")
+    return specs
+
+
+def parse_replications(text, total):
+    """"A:B" (either end optional) -> range of replication indices within [0, total); None: all."""
+    if text is None:
+        return range(total)
+    try:
+        a, b = (text.split(":") + [""])[:2] if ":" in text else (text, str(int(text) + 1))
+        a, b = int(a or 0), int(b or total)
+    except ValueError:
+        raise SystemExit(f"learning.py: --replications takes A:B (integers), got {text!r}")
+    if not 0 <= a < b <= total:
+        raise SystemExit(f"learning.py: --replications {text!r} is outside 0:{total}")
+    return range(a, b)
+
+
+def coverage_replication(problem, params, true_flat, X, n, r, cfg, out, verbose):
+    """One replication: learn θ from X (pinvi, the problem's settings), its SE by HMC draws at θ̂, signed z."""
+    tag = f"coverage_n{n}_r{r}"
+    res = run_method("pinvi", problem, X, problem.info["initial"](problem, X), {**cfg, "q": cfg["talos_q"]},
+                     cfg["talos_learn"], cfg["seed"], verbose, out, tag)
+    est = params.flat(res.values)
+    q_hat, _ = fit(problem, cfg["seed"], cfg["talos_q"], f"{tag} θ̂", verbose)
+    se, ess_se, _, hmc_rep = talos_standard_errors(problem, params, q_hat, res, n, cfg)
+    cols = params.columns()
+    H = np.array([res.history[c] for c in cols], float).T                    # (iterations, P)
+    z = (est - true_flat) / se
+    return {"n": n, "replication": r, **dict(zip(cols, est)), **{f"se {c}": v for c, v in zip(cols, se)},
+            **{f"z {c}": v for c, v in zip(cols, z)}, "max_abs_z": float(np.max(np.abs(z))),
+            "within_2se": bool(np.all(np.abs(z) <= 2)),
+            **{f"mc {c}": v for c, v in zip(cols, np.std(H[-100:], axis=0) / se)},
+            **{f"z_last {c}": v for c, v in zip(cols, (params.flat(res.last) - true_flat) / se)},
+            "se_ess": ess_se, "se_hmc_accept": hmc_rep["accept"], "seconds": res.seconds, "status": res.status}
+
+
+def coverage_summary(rows, cols):
+    """Per size and over all: per parameter the share of |z| ≤ 2 and the mean z², and the share of replications
+    with every parameter within two SE (and the same for z of the last iterate instead of the tail average)."""
+    out = []
+    for n in sorted({r["n"] for r in rows}) + ["all"]:
+        sel = [r for r in rows if n == "all" or r["n"] == n]
+        Z = np.array([[r[f"z {c}"] for c in cols] for r in sel])
+        Zl = np.array([[r[f"z_last {c}"] for c in cols] for r in sel])
+        out.append({"n": n, "replications": len(sel),
+                    **{f"within {c}": float(np.mean(np.abs(Z[:, j]) <= 2)) for j, c in enumerate(cols)},
+                    **{f"mean z² {c}": float(np.mean(Z[:, j] ** 2)) for j, c in enumerate(cols)},
+                    "within (all entries)": float(np.mean(np.abs(Z) <= 2)), "mean z² (all entries)": float(np.mean(Z**2)),
+                    "replications all within": float(np.mean(np.all(np.abs(Z) <= 2, axis=1))),
+                    "z_last within (all entries)": float(np.mean(np.abs(Zl) <= 2)),
+                    "z_last mean z² (all entries)": float(np.mean(Zl**2)),
+                    "mc noise / SE (median)": float(np.median([[r[f"mc {c}"] for c in cols] for r in sel]))})
+    return out
+
+
+def coverage_study(cfg, which, out, verbose):
+    """The replications `which` of `coverage_specs` (each written to OUT/coverage/rep-n<N>-<r>.json, skipped when
+    there), then, if every replication is there, the table. Returns (rows, summary) or (None, None)."""
+    problem = learn_talos()
+    data = talos_data(problem, cfg, out, verbose)
+    X_held = data["X"][max(cfg["talos_sizes"]):]
+    params = Parameters(problem.target, problem.info["parameters"])
+    true_flat = params.flat(problem.info["truth"])
+    cols = params.columns()
+    d = out / "coverage"
+    d.mkdir(exist_ok=True)
+    specs = coverage_specs(cfg)
+    for i in which:
+        n, r, rows = specs[i]
+        path = d / f"rep-n{n}-{r}.json"
+        if path.is_file():
+            log(f"coverage n={n} replication {r}: from {path}")
+            continue
+        row = coverage_replication(problem, params, true_flat, X_held[rows], n, r, cfg, d, verbose)
+        atomic_write_text(path, json.dumps(row, indent=1, default=lambda o: np.asarray(o).tolist()))
+        log(f"coverage n={n} replication {r}: z {np.round([row[f'z {c}'] for c in cols], 2)}")
+    paths = [d / f"rep-n{n}-{r}.json" for n, r, _ in specs]
+    if not all(p.is_file() for p in paths):
+        log(f"coverage: {sum(p.is_file() for p in paths)} of {len(paths)} replications done; the table waits for all")
+        return None, None
+    rows = []
+    for p in paths:
+        try:
+            rows.append(json.loads(p.read_text()))
+        except ValueError as exc:
+            raise SystemExit(f"learning.py: {p} is not a replication's JSON ({exc}); delete it to re-run it")
+    summary = coverage_summary(rows, cols)
+    C.write_table(out, "coverage", rows, list(dict.fromkeys(k for r in rows for k in r)),
+                  "learn-talos coverage: learned θ against the truth on disjoint demonstration sets",
+                  notes=coverage_notes(cfg))
+    return rows, summary
+
+
+def coverage_notes(cfg):
+    return [f"Replications: disjoint sets of the held-out HMC draws (sizes × count {cfg['coverage']}), each learned "
+            "from the problem's θ₀ with its settings (the main study's learner), SE as in talos.md (HMC draws at θ̂).",
+            "z = (θ̂ − θ)/SE signed; calibrated: |z| ≤ 2 with probability 0.954, E z² = 1; all 5 entries within "
+            "2 in 0.954⁵ ≈ 0.79 of the replications if they were independent.",
+            "θ̂: the learner's tail average (the last quarter of the iterates, `pinvi.learning.tail_average`); mc: the "
+            "standard deviation of θ over its last 100 iterations in SE (the Monte-Carlo noise that the average "
+            "removes); z_last: z of the last iterate instead (SE at θ̂)."]
+
+
 # ------------------------------------------------------------------------------------------ outputs
 def planar_figure(figure, data, path):
     import matplotlib.pyplot as plt
@@ -442,6 +567,19 @@ def main(argv=None):
                "machine": f"{platform.machine()}, Python {platform.python_version()}, NumPy {np.__version__}"}
     summary = ["# Learning expert parameters from demonstrations", "", f"Command: `{results['command']}`", ""]
     rows_all = []
+    if args.coverage:
+        specs = coverage_specs(cfg)
+        rows, cov = coverage_study(cfg, parse_replications(args.replications, len(specs)), out, args.verbose)
+        if rows is not None:
+            cols = ["n", "replications", "within (all entries)", "mean z² (all entries)", "replications all within",
+                    "z_last within (all entries)", "z_last mean z² (all entries)", "mc noise / SE (median)"]
+            text = ["# learn-talos coverage", "", f"Command: `{results['command']}`", "", C.markdown_table(cov, cols),
+                    "", C.markdown_table(cov, ["n"] + [k for k in cov[0] if k.startswith(("within θ", "mean z² θ"))]),
+                    "", *[f"- {n}" for n in coverage_notes(cfg)], "",
+                    f"Total {time.perf_counter() - t0:.0f} s on {results['machine']}."]
+            atomic_write_text(out / "coverage-summary.md", "\n".join(text) + "\n")
+            log(f"coverage: done; {out / 'coverage-summary.md'}")
+        return rows or []
     if "learn-planar" in args.problems:
         rows, figure, data, ll_true = planar_study(cfg, args.methods, out, args.verbose)
         rows_all += rows

@@ -376,6 +376,39 @@ def test_chains_resume_bit_identically(data, tmp_path):
         learn(small_target(START), data[:100], SPEC, q, checkpoint=ck, resume=True, **{**kw, "chains": 9})
 
 
+def test_theta_hat_is_the_tail_average_of_the_iterates(data):
+    """θ̂ = the mean in free coordinates (log widths, centred log weights) of the last ⌈average · iterations⌉
+    iterates: the history's θ rows (θ before each step) and the last θ; average=0 and a run stopped early give the
+    last iterate."""
+    q = fit_q(small_target(START))
+    kw = dict(iterations=12, lr=0.05, q_steps=1, seed=4, progress=False, **{**HMC_KW, "chains": 8, "burn_in": 5})
+    res = learn(small_target(START), data[:100], SPEC, q, average=0.25, **kw)
+    assert res.settings["averaged_iterates"] == 3
+    H = res.history
+    iterates = [{"ee.means": np.array([[H[f"θ:ee.means[{i}][{j}]"][t] for j in range(2)] for i in range(2)]),
+                 "ee.weights": np.array([H[f"θ:ee.weights[{i}]"][t] for i in range(2)]),
+                 "ee.std": np.array(H["θ:ee.std"][t])} for t in (-2, -1)] + [res.last]
+    np.testing.assert_allclose(res.values["ee.means"], np.mean([v["ee.means"] for v in iterates], axis=0), rtol=1e-12)
+    np.testing.assert_allclose(res.values["ee.std"], np.exp(np.mean([np.log(v["ee.std"]) for v in iterates])),
+                               rtol=1e-12)
+    lw = np.mean([np.log(v["ee.weights"]) - np.log(v["ee.weights"]).mean() for v in iterates], axis=0)
+    np.testing.assert_allclose(res.values["ee.weights"], np.exp(lw) / np.exp(lw).sum(), rtol=1e-12)
+    assert not np.allclose(res.values["ee.std"], res.last["ee.std"])          # the average is not the last iterate
+    # the target holds θ̂; the last iterate is the one the same run without averaging returns
+    assert float(res.parameters.values()["ee.std"]) == float(res.values["ee.std"])
+    plain = learn(small_target(START), data[:100], SPEC, q, average=0, **kw)
+    for k in plain.values:
+        np.testing.assert_array_equal(plain.values[k], res.last[k])
+        np.testing.assert_array_equal(plain.values[k], plain.last[k])
+    part = learn(small_target(START), data[:100], SPEC, q, average=0.25, seconds=1e-9, **kw)
+    assert part.status == "time budget" and part.settings["averaged_iterates"] == 1
+    for k in part.values:
+        np.testing.assert_array_equal(part.values[k], part.last[k])
+    for bad in (1.0, -0.1, True, "0.2"):
+        with pytest.raises(ValueError, match="average must be a fraction"):
+            learn(small_target(START), data[:100], SPEC, q, average=bad, **kw)
+
+
 def test_chains_bad_input_gets_clear_errors(data):
     t = small_target()
     q = GaussianMixture(np.zeros((1, 2)), chol=np.eye(2)[None])
@@ -507,6 +540,38 @@ def test_learning_script_quick_mode(tmp_path):
     assert len(se) == 5 and np.all(np.isfinite(se)) and np.all(np.array(se) > 0)
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["planar"][0]["method"] == "truth" and "talos_data" in data
+
+
+def test_learning_script_coverage_quick(tmp_path):
+    """--coverage: one JSON per replication (disjoint held-out rows), reused on a second run; the table once all are
+    there; --replications selects a range, with clear errors for a bad one."""
+    mod = _script()
+    assert mod.main(["--quick", "--coverage", "--replications", "1:2", "--out", str(tmp_path)]) == []
+    assert sorted(p.name for p in (tmp_path / "coverage").glob("rep-*.json")) == ["rep-n20-1.json"]
+    assert not (tmp_path / "coverage.md").exists()
+    first = (tmp_path / "coverage" / "rep-n20-1.json").read_text()
+    rows = mod.main(["--quick", "--coverage", "--out", str(tmp_path)])
+    assert (tmp_path / "coverage" / "rep-n20-1.json").read_text() == first          # reused, not re-run
+    assert [(r["n"], r["replication"]) for r in rows] == [(20, 0), (20, 1)]
+    for r in rows:
+        z = [v for k, v in r.items() if k.startswith("z θ:")]
+        se = [v for k, v in r.items() if k.startswith("se θ:")]
+        est = [v for k, v in r.items() if k.startswith("θ:")]
+        assert len(z) == len(se) == len(est) == 5 and np.all(np.array(se) > 0)
+        truth = [0.1, 0.5, 1.0, 0.02, 0.01]
+        np.testing.assert_allclose(z, (np.array(est) - truth) / np.array(se), rtol=1e-9)
+        assert r["within_2se"] == bool(np.all(np.abs(z) <= 2))
+    text = (tmp_path / "coverage-summary.md").read_text()
+    assert "| 20 | 2 |" in text and "| all | 2 |" in text
+    assert (tmp_path / "coverage.csv").is_file()
+    specs = mod.coverage_specs({"coverage": {50: 2, 20: 1}, "held_out": 120})
+    assert [(n, r, s.start, s.stop) for n, r, s in specs] == [(20, 0, 0, 20), (50, 0, 20, 70), (50, 1, 70, 120)]
+    with pytest.raises(ValueError, match="need 170 held-out draws"):
+        mod.coverage_specs({"coverage": {50: 3, 20: 1}, "held_out": 120})
+    for bad in ("3:9", "a:b", "2:1"):
+        with pytest.raises(SystemExit, match="--replications"):
+            mod.parse_replications(bad, 3)
+    assert list(mod.parse_replications("1:", 3)) == [1, 2] and list(mod.parse_replications("2", 3)) == [2]
 
 
 def test_the_study_uses_the_problems_learning_settings():

@@ -478,14 +478,15 @@ def score_covariance(parameters, q=None, n=20_000, rng=None, free=False, chunk=2
     return (F - mu).T @ ((F - mu) * w[:, None]), float(1.0 / np.sum(w**2))
 
 
-def standard_errors(parameters, q=None, n_data=None, n=20_000, rng=None, draws=None):
+def standard_errors(parameters, q=None, n_data=None, n=20_000, rng=None, draws=None, free=False):
     """Asymptotic standard errors of the maximum-likelihood θ̂ from n_data independent demonstrations:
     √diag(I⁻¹ / n_data), I = Cov_p[score] (`score_covariance`, by IS with q or from `draws` of p; a pseudo-inverse
-    where I is singular, e.g. the weights on a simplex). Returns (se in the order of `parameters.columns()`,
-    effective sample size)."""
+    where I is singular, e.g. the weights on a simplex). `free`: of the free coordinates φ instead (log of a width:
+    SE(log σ̂) = SE(σ̂)/σ̂), where the log-likelihood of a width is closer to quadratic at small n, so that
+    (φ̂ − φ)/SE is closer to N(0, 1). Returns (se in the order of `parameters.columns()`, effective sample size)."""
     if n_data is None or n_data < 1:
         raise ValueError(f"n_data must be the number of demonstrations (≥ 1), got {n_data!r}")
-    C, e = score_covariance(parameters, q, n, rng, draws=draws)
+    C, e = score_covariance(parameters, q, n, rng, free=free, draws=draws)
     return np.sqrt(np.clip(np.diag(np.linalg.pinv(C)), 0.0, None) / float(n_data)), e
 
 

@@ -309,12 +309,21 @@ def talos_draws(problem, res, q_hat, cfg, rng, seed):
 def talos_standard_errors(problem, params, q_hat, res, n, cfg):
     """The asymptotic SE of θ̂ from HMC draws of p(· | θ̂) (`pinvi.learning.hmc_draws`: chains started at the learned
     chains, or at draws of q_hat for a method without them, whitened by q_hat's draws), and, for comparison, by IS
-    with q_hat (biased where q_hat under-covers p). Returns (se, its ESS, se by IS, {accept, seconds})."""
+    with q_hat (biased where q_hat under-covers p). Returns (se, its ESS, se by IS, {accept, seconds, se_free: the
+    SE of the free coordinates (log of the widths) from the same draws})."""
     t = time.perf_counter()
     draws, hres = talos_draws(problem, res, q_hat, cfg, np.random.default_rng([cfg["seed"], 22]), [cfg["seed"], 24])
     se, ess_se = standard_errors(params, n_data=n, draws=draws)
+    se_free, _ = standard_errors(params, n_data=n, draws=draws, free=True)
     se_is, _ = standard_errors(params, q_hat, n, n=cfg["n_is"] // 5, rng=np.random.default_rng([cfg["seed"], 22]))
-    return se, ess_se, se_is, {"accept": float(np.mean(hres.accept_stat)), "seconds": time.perf_counter() - t}
+    return se, ess_se, se_is, {"accept": float(np.mean(hres.accept_stat)), "seconds": time.perf_counter() - t,
+                               "se_free": se_free}
+
+
+def free_z(params, est, true_flat, se_free):
+    """z in the free coordinates: (φ̂ − φ)/SE(φ̂), φ = log θ for a width (the same as z for a real entry)."""
+    phi = [np.concatenate([np.ravel(v) for v in params.free(params.unflat(t)).values()]) for t in (est, true_flat)]
+    return (phi[0] - phi[1]) / se_free
 
 
 def talos_likelihood_ratios(problem, params, est, true_flat, res, q_hat, X, cfg):
@@ -375,6 +384,7 @@ def talos_study(cfg, methods, out, verbose):
             ll = held_out_log_likelihood(target, X_test, q_hat, n=cfg["n_is"],
                                          rng=np.random.default_rng([cfg["seed"], 23]))
             z = np.abs(est - true_flat) / se
+            z_free = free_z(params, est, true_flat, hmc_rep["se_free"])
             params.set(res.values)
             z_lr, z_lr_se = talos_likelihood_ratios(problem, params, est, true_flat, res, q_hat, X, cfg)
             z_is = np.abs(est - true_flat) / se_is
@@ -384,6 +394,8 @@ def talos_study(cfg, methods, out, verbose):
                    "max_z": float(np.max(z)), "within_2se": bool(np.all(z <= 2)),
                    **{f"z_lr {c}": v for c, v in zip(cols, z_lr)}, **{f"lr_se {c}": v for c, v in zip(cols, z_lr_se)},
                    "max_abs_z_lr": float(np.max(np.abs(z_lr))), "within_2se_lr": bool(np.all(np.abs(z_lr) <= 2)),
+                   **{f"z_free {c}": v for c, v in zip(cols, z_free)}, "max_abs_z_free": float(np.max(np.abs(z_free))),
+                   "within_2se_free": bool(np.all(np.abs(z_free) <= 2)),
                    "heldout_ll": ll["mean"], "heldout_ll_se": ll["log_z_stderr"], "ess": ll["ess"],
                    "se_ess": ess_se, "se_hmc_accept": hmc_rep["accept"], "se_seconds": hmc_rep["seconds"],
                    **{f"se_is {c}": v for c, v in zip(cols, se_is)}, "max_z_is_se": float(np.max(z_is)),
@@ -437,9 +449,11 @@ def coverage_replication(problem, params, true_flat, X, n, r, cfg, out, verbose)
     cols = params.columns()
     H = np.array([res.history[c] for c in cols], float).T                    # (iterations, P)
     z = (est - true_flat) / se
+    zf = free_z(params, est, true_flat, hmc_rep["se_free"])
     return {"n": n, "replication": r, **dict(zip(cols, est)), **{f"se {c}": v for c, v in zip(cols, se)},
             **{f"z {c}": v for c, v in zip(cols, z)}, "max_abs_z": float(np.max(np.abs(z))),
-            "within_2se": bool(np.all(np.abs(z) <= 2)),
+            "within_2se": bool(np.all(np.abs(z) <= 2)), **{f"z_free {c}": v for c, v in zip(cols, zf)},
+            "max_abs_z_free": float(np.max(np.abs(zf))),
             **{f"mc {c}": v for c, v in zip(cols, np.std(H[-100:], axis=0) / se)},
             **{f"z_last {c}": v for c, v in zip(cols, (params.flat(res.last) - true_flat) / se)},
             "se_ess": ess_se, "se_hmc_accept": hmc_rep["accept"], "seconds": res.seconds, "status": res.status}
@@ -453,11 +467,16 @@ def coverage_summary(rows, cols):
         sel = [r for r in rows if n == "all" or r["n"] == n]
         Z = np.array([[r[f"z {c}"] for c in cols] for r in sel])
         Zl = np.array([[r[f"z_last {c}"] for c in cols] for r in sel])
+        Zf = np.array([[r[f"z_free {c}"] for c in cols] for r in sel])
         out.append({"n": n, "replications": len(sel),
                     **{f"within {c}": float(np.mean(np.abs(Z[:, j]) <= 2)) for j, c in enumerate(cols)},
                     **{f"mean z² {c}": float(np.mean(Z[:, j] ** 2)) for j, c in enumerate(cols)},
                     "within (all entries)": float(np.mean(np.abs(Z) <= 2)), "mean z² (all entries)": float(np.mean(Z**2)),
                     "replications all within": float(np.mean(np.all(np.abs(Z) <= 2, axis=1))),
+                    **{f"within (free) {c}": float(np.mean(np.abs(Zf[:, j]) <= 2)) for j, c in enumerate(cols)},
+                    "z_free within (all entries)": float(np.mean(np.abs(Zf) <= 2)),
+                    "z_free mean z² (all entries)": float(np.mean(Zf**2)),
+                    "replications all within (free)": float(np.mean(np.all(np.abs(Zf) <= 2, axis=1))),
                     "z_last within (all entries)": float(np.mean(np.abs(Zl) <= 2)),
                     "z_last mean z² (all entries)": float(np.mean(Zl**2)),
                     "mc noise / SE (median)": float(np.median([[r[f"mc {c}"] for c in cols] for r in sel]))})
@@ -507,6 +526,7 @@ def coverage_notes(cfg):
             "from the problem's θ₀ with its settings (the main study's learner), SE as in talos.md (HMC draws at θ̂).",
             "z = (θ̂ − θ)/SE signed; calibrated: |z| ≤ 2 with probability 0.954, E z² = 1; all 5 entries within "
             "2 in 0.954⁵ ≈ 0.79 of the replications if they were independent.",
+            "z_free: z in the free coordinates (log of a width, SE(log σ̂) = SE(σ̂)/σ̂; the same z for the means).",
             "θ̂: the learner's tail average (the last quarter of the iterates, `pinvi.learning.tail_average`); mc: the "
             "standard deviation of θ over its last 100 iterations in SE (the Monte-Carlo noise that the average "
             "removes); z_last: z of the last iterate instead (SE at θ̂)."]
@@ -572,9 +592,11 @@ def main(argv=None):
         rows, cov = coverage_study(cfg, parse_replications(args.replications, len(specs)), out, args.verbose)
         if rows is not None:
             cols = ["n", "replications", "within (all entries)", "mean z² (all entries)", "replications all within",
+                    "z_free within (all entries)", "z_free mean z² (all entries)", "replications all within (free)",
                     "z_last within (all entries)", "z_last mean z² (all entries)", "mc noise / SE (median)"]
             text = ["# learn-talos coverage", "", f"Command: `{results['command']}`", "", C.markdown_table(cov, cols),
-                    "", C.markdown_table(cov, ["n"] + [k for k in cov[0] if k.startswith(("within θ", "mean z² θ"))]),
+                    "", C.markdown_table(cov, ["n"] + [k for k in cov[0] if k.startswith(("within θ", "mean z² θ",
+                                                                                          "within (free) θ"))]),
                     "", *[f"- {n}" for n in coverage_notes(cfg)], "",
                     f"Total {time.perf_counter() - t0:.0f} s on {results['machine']}."]
             atomic_write_text(out / "coverage-summary.md", "\n".join(text) + "\n")
@@ -593,7 +615,7 @@ def main(argv=None):
         rows, data, ll_true = talos_study(cfg, args.methods, out, args.verbose)
         rows_all += rows
         cols = ["method", "n"] + [k for k in rows[0] if k.startswith("θ:")]
-        cols += ["max_z", "within_2se", "max_abs_z_lr", "within_2se_lr", "max_z_is_se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
+        cols += ["max_z", "within_2se", "max_abs_z_free", "max_abs_z_lr", "within_2se_lr", "max_z_is_se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
         allcols = list(dict.fromkeys(k for r in rows for k in r))
         C.write_table(out, "talos", rows, allcols, "learn-talos: gripper target and balance margin from HMC demonstrations",
                       notes=talos_notes(data, cfg))
@@ -641,14 +663,16 @@ def talos_notes(data, cfg):
             "SE: the asymptotic standard error of the MLE at θ̂, √diag(I⁻¹/n), I = Cov_p[∂ log p̃/∂θ] from HMC draws "
             f"of p(· | θ̂) (`hmc_draws`: the {learn['chains']} learned chains continued, {se['warmup']} warm-up "
             f"and {se['draws']} draws each, whitened by {se['metric']} draws of a mixture fitted to p̃(· | θ̂); its "
-            "ESS se_ess); z = |θ̂ − θ|/SE. For comparison se_is/max_z_is_se: I by importance sampling with that "
+            "ESS se_ess); z = |θ̂ − θ|/SE; z_free the same in the free coordinates (log of a width: "
+            "SE(log σ̂) = SE(σ̂)/σ̂, closer to N(0, 1) at small n). θ̂: the learner's tail average (the last quarter "
+            "of its iterates). For comparison se_is/max_z_is_se: I by importance sampling with that "
             "mixture (biased where it under-covers p).",
             "z_lr: the signed root of the likelihood-ratio statistic 2 [ℓ(θ̂) − ℓ(θ̂ with that entry at the truth)] "
             "(`log_likelihood_ratio`: the normalisers' ratio by importance sampling from HMC draws of p(· | θ̂ with "
             "that entry true), the other entries held at θ̂), its stderr lr_se on the statistic; ≈ z where the "
-            "log-likelihood is quadratic, and still valid where θ̂ sits at a boundary (the balance width at n = 50: "
-            "no demonstration leaves the support polygon, so the likelihood grows as the width shrinks and the "
-            "asymptotic SE is not a measure of the uncertainty). |z_lr| ≤ 2: the truth inside the likelihood "
+            "log-likelihood is quadratic, and still valid where θ̂ sits at a boundary (a width run towards zero "
+            "when no demonstration reaches the inequality's soft edge, e.g. the balance width at n = 50, seed 0: "
+            "there the asymptotic SE is not a measure of the uncertainty). |z_lr| ≤ 2: the truth inside the likelihood "
             "interval of two standard errors (a likelihood drop of 2).",
             "Direct mixture: Gaussian mixtures fitted by EM to the same demonstrations on the 34-D chart, the best of "
             "K × regularisation on the held-out set itself."]

@@ -461,6 +461,9 @@ def test_standard_errors_from_draws_match_the_exact_fisher_information(data):
     se, e = standard_errors(params, n_data=400, draws=exact_draws(t, 20_000, seed=11))
     assert e == 20_000
     np.testing.assert_allclose(se, exact_se, rtol=0.05)
+    # in free coordinates (log σ; the means are real): the delta method, SE(log σ̂) = SE(σ̂)/σ̂, the same draws
+    se_free, _ = standard_errors(params, n_data=400, draws=exact_draws(t, 20_000, seed=11), free=True)
+    np.testing.assert_allclose(se_free, se / np.r_[0.25, np.ones(4)], rtol=1e-10)
     # HMC draws (chains (C, N, dim): the ESS from the chains). HMC does not cross between the modes (the two goals):
     # the chains keep the mode shares of their starts, so they start at draws of p (here exact ones; in the study
     # the learned chains, which q's independence moves keep at p's shares)

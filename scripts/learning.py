@@ -29,7 +29,8 @@ errors on disjoint sets of the held-out draws (8 sets of 50, 3 of 200; the held-
 there), each a replication of the acceptance "every learned parameter within two standard errors": per parameter the
 share of |z| ≤ 2 (0.954 if calibrated) and the mean z² (1); also the learner's Monte-Carlo noise (the spread of θ
 over its last 100 iterations, in SE) and z of its last iterate instead of the tail average θ̂. `--replications A:B` runs replications A to B − 1 (processes in parallel share OUT/coverage/, one JSON
-file per replication, reused when present); the table (coverage.csv/.md) is written once all are there.
+file per replication, reused when present); the tables (coverage.csv/.md, coverage-summary.md) and the figure
+(coverage.png: z per parameter and replication) are written once all are there.
 
 Fits (the q of every θ) use `pinvi.solve` with the problem's recipe. The demonstrations are cached in
 OUT/data/ (reused when the settings match). Outputs in --out (default results/learning): planar.csv/.md,
@@ -518,7 +519,29 @@ def coverage_study(cfg, which, out, verbose):
     C.write_table(out, "coverage", rows, list(dict.fromkeys(k for r in rows for k in r)),
                   "learn-talos coverage: learned θ against the truth on disjoint demonstration sets",
                   notes=coverage_notes(cfg))
+    coverage_figure(rows, cols, out / "coverage.png")
     return rows, summary
+
+
+def coverage_figure(rows, cols, path):
+    """z of every replication per parameter (jittered by size), the ±2 band, and the share within it."""
+    import matplotlib.pyplot as plt
+    sizes = sorted({r["n"] for r in rows})
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    ax.axhspan(-2, 2, color="0.92", zorder=0)
+    for k, n in enumerate(sizes):
+        Z = np.array([[r[f"z {c}"] for c in cols] for r in rows if r["n"] == n])
+        off = (k - (len(sizes) - 1) / 2) * 0.25
+        for j in range(len(cols)):
+            ax.scatter(np.full(len(Z), j + off), Z[:, j], s=14, color=f"C{k}", label=f"n = {n}" if j == 0 else None)
+    Z = np.array([[r[f"z {c}"] for c in cols] for r in rows])
+    ax.set_xticks(range(len(cols)))
+    ax.set_xticklabels([c.replace("θ:", "") for c in cols], fontsize=7)
+    ax.set_ylabel("z = (θ̂ − θ) / SE", fontsize=8)
+    ax.set_title(f"learn-talos: {len(rows)} disjoint demonstration sets; {np.mean(np.abs(Z) <= 2):.0%} of "
+                 f"{Z.size} within 2 SE (calibrated: 95 %), mean z² {np.mean(Z**2):.2f}", fontsize=8)
+    ax.legend(fontsize=7)
+    C.save_figure(fig, path)
 
 
 def coverage_notes(cfg):

@@ -566,7 +566,7 @@ def test_learning_script_coverage_quick(tmp_path):
         assert r["within_2se"] == bool(np.all(np.abs(z) <= 2))
     text = (tmp_path / "coverage-summary.md").read_text()
     assert "| 20 | 2 |" in text and "| all | 2 |" in text
-    assert (tmp_path / "coverage.csv").is_file()
+    assert (tmp_path / "coverage.csv").is_file() and (tmp_path / "coverage.png").stat().st_size > 0
     specs = mod.coverage_specs({"coverage": {50: 2, 20: 1}, "held_out": 120})
     assert [(n, r, s.start, s.stop) for n, r, s in specs] == [(20, 0, 0, 20), (50, 0, 20, 70), (50, 1, 70, 120)]
     with pytest.raises(ValueError, match="need 170 held-out draws"):

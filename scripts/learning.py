@@ -4,6 +4,7 @@
     python scripts/learning.py --quick --out DIR       # CI size (both problems, small), about a minute
     python scripts/learning.py --problems learn-planar --seed 1
     python scripts/learning.py --coverage [--replications A:B]   # learn-talos: z over disjoint demonstration sets
+    python scripts/learning.py --data-check            # learn-talos: the demonstrations' own deviation (seconds)
 
 learn-planar (three goals with unequal masses; goal positions, mixing weights and width unknown), from 50, 200 and
 1000 exact demonstrations: pinvi-learn (`pinvi.learning.learn`: warm-started VI updates of a mixture q and Adam
@@ -96,6 +97,8 @@ def parser():
     ap.add_argument("--verbose", action="store_true", help="the fits' and learners' progress lines")
     ap.add_argument("--coverage", action="store_true",
                     help="learn-talos only: the coverage study on disjoint sets of the held-out draws")
+    ap.add_argument("--data-check", action="store_true",
+                    help="learn-talos only: how unusual the cached demonstrations are under the truth (no learner)")
     ap.add_argument("--replications", default=None, metavar="A:B",
                     help="with --coverage: run replications A to B − 1 only (default all)")
     return ap
@@ -350,6 +353,44 @@ def talos_likelihood_ratios(problem, params, est, true_flat, res, q_hat, X, cfg)
     return np.array(z), np.array(se)
 
 
+def data_deviation(params, truth, X, X_ref):
+    """How unusual the demonstrations X are under the truth, with no learner: the one-step (Fisher scoring) move
+    from the true θ, Δ = I⁻¹ (mean_X s − mean_ref s), s = ∂ log p̃/∂θ at the truth and I = Cov(s) over X_ref (draws
+    of p at the truth, the held-out set: E_p[s] and I from them), z_data = Δ / √(diag(I⁻¹) (1/N + 1/M)) ≈ N(0, 1)
+    for demonstrations drawn from p. To first order θ̂_MLE − θ ≈ Δ: z_data ≈ z where a miss is the data's, not the
+    learner's. Returns (θ + Δ, z_data) in the order of `params.columns()`; the experts' values are restored."""
+    saved = params.values()
+    params.set(truth)
+    try:
+        F = [np.concatenate([v.reshape(len(A), -1) for v in (params.scores(A)[1][k] for k in params.names)], axis=1)
+             for A in (X, X_ref)]
+    finally:
+        params.set(saved)
+    info = np.atleast_2d(np.cov(F[1].T))
+    delta = np.linalg.solve(info, F[0].mean(axis=0) - F[1].mean(axis=0))
+    se = np.sqrt(np.diag(np.linalg.inv(info)) * (1.0 / len(X) + 1.0 / len(X_ref)))
+    return params.flat(truth) + delta, delta / se
+
+
+def data_check(cfg, out, verbose):
+    """`--data-check`: `data_deviation` of the learn-talos demonstrations of each size (the cached ones), in
+    data-check.md/.csv; seconds, no learner."""
+    problem = learn_talos()
+    data = talos_data(problem, cfg, out, verbose)
+    n_train = max(cfg["talos_sizes"])
+    params = Parameters(problem.target, problem.info["parameters"])
+    cols = params.columns()
+    rows = []
+    for n in cfg["talos_sizes"]:
+        one, z = data_deviation(params, problem.info["truth"], data["X"][:n], data["X"][n_train:])
+        rows.append({"n": n, **{f"one-step {c}": v for c, v in zip(cols, one)},
+                     **{f"z_data {c}": v for c, v in zip(cols, z)}, "max_abs_z_data": float(np.max(np.abs(z)))})
+        log(f"learn-talos n={n}: the demonstrations' one-step θ {np.round(one, 4)}, z_data {np.round(z, 2)}")
+    C.write_table(out, "data-check", rows, list(rows[0]), "learn-talos: how unusual the demonstrations are under "
+                  "the truth (no learner)", notes=[data_deviation.__doc__.split("\n\n")[0].replace("\n    ", " ")])
+    return rows
+
+
 def talos_study(cfg, methods, out, verbose):
     problem = learn_talos()
     target = problem.target
@@ -370,6 +411,7 @@ def talos_study(cfg, methods, out, verbose):
         X = X_train[:n]
         theta0 = problem.info["initial"](problem, X)
         gm = direct_mixture(X, X_test, cfg["gmm_components"], cfg["gmm_reg"], cfg["seed"])
+        z_data = data_deviation(params, truth, X, X_test)[1]
         rows.append({"problem": "learn-talos", "method": "direct mixture (EM)", "n": n, "heldout_ll": gm["heldout_ll"],
                      "heldout_ll_se": 0.0, "note": f"K = {gm['components']}, reg {gm['reg']:g}·var, train "
                                                    f"log-lik {gm['train_ll']:.2f} (best on the held-out set)"})
@@ -397,6 +439,7 @@ def talos_study(cfg, methods, out, verbose):
                    "max_abs_z_lr": float(np.max(np.abs(z_lr))), "within_2se_lr": bool(np.all(np.abs(z_lr) <= 2)),
                    **{f"z_free {c}": v for c, v in zip(cols, z_free)}, "max_abs_z_free": float(np.max(np.abs(z_free))),
                    "within_2se_free": bool(np.all(np.abs(z_free) <= 2)),
+                   **{f"z_data {c}": v for c, v in zip(cols, z_data)}, "max_abs_z_data": float(np.max(np.abs(z_data))),
                    "heldout_ll": ll["mean"], "heldout_ll_se": ll["log_z_stderr"], "ess": ll["ess"],
                    "se_ess": ess_se, "se_hmc_accept": hmc_rep["accept"], "se_seconds": hmc_rep["seconds"],
                    **{f"se_is {c}": v for c, v in zip(cols, se_is)}, "max_z_is_se": float(np.max(z_is)),
@@ -610,6 +653,8 @@ def main(argv=None):
                "machine": f"{platform.machine()}, Python {platform.python_version()}, NumPy {np.__version__}"}
     summary = ["# Learning expert parameters from demonstrations", "", f"Command: `{results['command']}`", ""]
     rows_all = []
+    if args.data_check:
+        return data_check(cfg, out, args.verbose)
     if args.coverage:
         specs = coverage_specs(cfg)
         rows, cov = coverage_study(cfg, parse_replications(args.replications, len(specs)), out, args.verbose)
@@ -638,7 +683,7 @@ def main(argv=None):
         rows, data, ll_true = talos_study(cfg, args.methods, out, args.verbose)
         rows_all += rows
         cols = ["method", "n"] + [k for k in rows[0] if k.startswith("θ:")]
-        cols += ["max_z", "within_2se", "max_abs_z_free", "max_abs_z_lr", "within_2se_lr", "max_z_is_se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
+        cols += ["max_z", "within_2se", "max_abs_z_free", "max_abs_z_data", "max_abs_z_lr", "within_2se_lr", "max_z_is_se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
         allcols = list(dict.fromkeys(k for r in rows for k in r))
         C.write_table(out, "talos", rows, allcols, "learn-talos: gripper target and balance margin from HMC demonstrations",
                       notes=talos_notes(data, cfg))
@@ -697,6 +742,9 @@ def talos_notes(data, cfg):
             "when no demonstration reaches the inequality's soft edge, e.g. the balance width at n = 50, seed 0: "
             "there the asymptotic SE is not a measure of the uncertainty). |z_lr| ≤ 2: the truth inside the likelihood "
             "interval of two standard errors (a likelihood drop of 2).",
+            "z_data: the demonstrations' own deviation under the truth, no learner (the one-step move from the "
+            "true θ by the data's scores, E_p and I from the held-out draws; `data_deviation`): z ≈ z_data where a "
+            "miss is the data's.",
             "Direct mixture: Gaussian mixtures fitted by EM to the same demonstrations on the 34-D chart, the best of "
             "K × regularisation on the held-out set itself."]
 

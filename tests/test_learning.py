@@ -577,6 +577,26 @@ def test_learning_script_coverage_quick(tmp_path):
     assert list(mod.parse_replications("1:", 3)) == [1, 2] and list(mod.parse_replications("2", 3)) == [2]
 
 
+def test_data_deviation_is_the_first_order_mle_on_the_grid(data):
+    """scripts/learning.py's data_deviation (no learner): the one-step move from the truth by the data's scores is
+    the exact MLE to a fraction of a standard error, its z that of the MLE; demonstrations of another θ are far."""
+    mod = _script()
+    spec = {"ee.means": "real", "ee.std": "positive"}
+    truth = {k: TRUE[k] for k in spec}
+    params = Parameters(small_target(), spec)
+    ref = exact_draws(small_target(), 50_000, seed=103)
+    one, z = mod.data_deviation(params, truth, data, ref)
+    t2 = small_target()
+    p2 = Parameters(t2, spec)
+    mle = p2.flat(exact_mle(t2, p2, data, p2.free()))
+    se = standard_errors(Parameters(small_target(), spec), n_data=len(data), draws=ref)[0]
+    assert np.max(np.abs(one - mle) / se) < 0.3
+    np.testing.assert_allclose(z, (mle - params.flat(truth)) / se, atol=0.35)
+    assert float(params.values()["ee.std"]) == 0.25                       # the experts' values restored
+    _, z_other = mod.data_deviation(params, truth, exact_draws(small_target(START), 400, seed=4), ref)
+    assert np.max(np.abs(z_other)) > 10
+
+
 def test_the_study_uses_the_problems_learning_settings():
     """scripts/learning.py holds a study, not a recipe: its full-size learn settings are the problems' own."""
     import importlib.util

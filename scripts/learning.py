@@ -512,6 +512,7 @@ def coverage_summary(rows, cols):
         Z = np.array([[r[f"z {c}"] for c in cols] for r in sel])
         Zl = np.array([[r[f"z_last {c}"] for c in cols] for r in sel])
         Zf = np.array([[r[f"z_free {c}"] for c in cols] for r in sel])
+        Zd = np.array([[r[f"z_data {c}"] for c in cols] for r in sel])
         out.append({"n": n, "replications": len(sel),
                     **{f"within {c}": float(np.mean(np.abs(Z[:, j]) <= 2)) for j, c in enumerate(cols)},
                     **{f"mean z² {c}": float(np.mean(Z[:, j] ** 2)) for j, c in enumerate(cols)},
@@ -521,6 +522,9 @@ def coverage_summary(rows, cols):
                     "z_free within (all entries)": float(np.mean(np.abs(Zf) <= 2)),
                     "z_free mean z² (all entries)": float(np.mean(Zf**2)),
                     "replications all within (free)": float(np.mean(np.all(np.abs(Zf) <= 2, axis=1))),
+                    "z_data mean z² (all entries)": float(np.mean(Zd**2)),
+                    "corr(z, z_data)": float(np.corrcoef(Z.ravel(), Zd.ravel())[0, 1]) if Z.size > 1 else float("nan"),
+                    **{f"mean z_data² {c}": float(np.mean(Zd[:, j] ** 2)) for j, c in enumerate(cols)},
                     "z_last within (all entries)": float(np.mean(np.abs(Zl) <= 2)),
                     "z_last mean z² (all entries)": float(np.mean(Zl**2)),
                     "mc noise / SE (median)": float(np.median([[r[f"mc {c}"] for c in cols] for r in sel]))})
@@ -553,11 +557,15 @@ def coverage_study(cfg, which, out, verbose):
         log(f"coverage: {sum(p.is_file() for p in paths)} of {len(paths)} replications done; the table waits for all")
         return None, None
     rows = []
-    for p in paths:
+    for p, (n, r, sl) in zip(paths, specs):
         try:
-            rows.append(json.loads(p.read_text()))
+            row = json.loads(p.read_text())
         except ValueError as exc:
             raise SystemExit(f"learning.py: {p} is not a replication's JSON ({exc}); delete it to re-run it")
+        rest = np.ones(len(X_held), bool)
+        rest[sl] = False                          # the data's own deviation against the other held-out draws
+        z_data = data_deviation(params, problem.info["truth"], X_held[sl], X_held[rest])[1]
+        rows.append({**row, **{f"z_data {c}": v for c, v in zip(cols, z_data)}})
     summary = coverage_summary(rows, cols)
     C.write_table(out, "coverage", rows, list(dict.fromkeys(k for r in rows for k in r)),
                   "learn-talos coverage: learned θ against the truth on disjoint demonstration sets",
@@ -593,6 +601,9 @@ def coverage_notes(cfg):
             "z = (θ̂ − θ)/SE signed; calibrated: |z| ≤ 2 with probability 0.954, E z² = 1; all 5 entries within "
             "2 in 0.954⁵ ≈ 0.79 of the replications if they were independent.",
             "z_free: z in the free coordinates (log of a width, SE(log σ̂) = SE(σ̂)/σ̂; the same z for the means).",
+            "z_data: the replication's demonstrations' own deviation under the truth with no learner "
+            "(`data_deviation` against the other held-out draws); corr(z, z_data) near 1: the learner follows its "
+            "data, and mean z² follows the data's mean z_data².",
             "θ̂: the learner's tail average (the last quarter of the iterates, `pinvi.learning.tail_average`); mc: the "
             "standard deviation of θ over its last 100 iterations in SE (the Monte-Carlo noise that the average "
             "removes); z_last: z of the last iterate instead (SE at θ̂)."]
@@ -661,10 +672,10 @@ def main(argv=None):
         if rows is not None:
             cols = ["n", "replications", "within (all entries)", "mean z² (all entries)", "replications all within",
                     "z_free within (all entries)", "z_free mean z² (all entries)", "replications all within (free)",
-                    "z_last within (all entries)", "z_last mean z² (all entries)", "mc noise / SE (median)"]
+                    "z_data mean z² (all entries)", "corr(z, z_data)", "z_last within (all entries)", "z_last mean z² (all entries)", "mc noise / SE (median)"]
             text = ["# learn-talos coverage", "", f"Command: `{results['command']}`", "", C.markdown_table(cov, cols),
                     "", C.markdown_table(cov, ["n"] + [k for k in cov[0] if k.startswith(("within θ", "mean z² θ",
-                                                                                          "within (free) θ"))]),
+                                                                                          "mean z_data² θ"))]),
                     "", *[f"- {n}" for n in coverage_notes(cfg)], "",
                     f"Total {time.perf_counter() - t0:.0f} s on {results['machine']}."]
             atomic_write_text(out / "coverage-summary.md", "\n".join(text) + "\n")
@@ -690,9 +701,18 @@ def main(argv=None):
         summary += ["## learn-talos", "", C.markdown_table(rows, cols), "", *[f"- {n}" for n in talos_notes(data, cfg)], ""]
         results["talos"] = rows
         results["talos_data"] = {k: np.asarray(v).tolist() for k, v in data.items() if k not in ("X", "settings")}
-    for name, key in (("planar", "learn-planar"), ("talos", "learn-talos")):       # a problem not run now: its last tables
+    try:                                                    # a problem not run now keeps its last results
+        previous = json.loads((out / "results.json").read_text()) if (out / "results.json").is_file() else {}
+    except ValueError:
+        previous = {}
+    for name, key in (("planar", "learn-planar"), ("talos", "learn-talos")):
         if key not in args.problems and (out / f"{name}.md").is_file():
             summary += ["## " + key + " (from the last run)", "", *(out / f"{name}.md").read_text().splitlines()[2:], ""]
+        if key not in args.problems:
+            for k in (name, f"{name}_data"):
+                if k in previous:
+                    results[k] = previous[k]
+                    results.setdefault("from_the_last_run", {})[k] = previous.get("command")
     summary += [f"Total {time.perf_counter() - t0:.0f} s on {results['machine']}."]
     (out / "summary.md").write_text("\n".join(summary) + "\n")
     (out / "results.json").write_text(json.dumps(results, indent=1, default=lambda o: np.asarray(o).tolist()))

@@ -543,6 +543,12 @@ def test_learning_script_quick_mode(tmp_path):
     assert len(se) == 5 and np.all(np.isfinite(se)) and np.all(np.array(se) > 0)
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["planar"][0]["method"] == "truth" and "talos_data" in data
+    # a run of one problem keeps the other's results (tables and results.json) from the last run
+    mod.main(["--quick", "--problems", "learn-planar", "--methods", "pinvi", "--out", str(tmp_path)])
+    again = json.loads((tmp_path / "results.json").read_text())
+    assert again["talos"] == data["talos"] and again["from_the_last_run"]["talos"] == data["command"]
+    assert {r["method"] for r in again["planar"]} == {"truth", "pinvi"}
+    assert "## learn-talos (from the last run)" in (tmp_path / "summary.md").read_text()
 
 
 def test_learning_script_coverage_quick(tmp_path):

@@ -5,6 +5,7 @@
     python scripts/learning.py --problems learn-planar --seed 1
     python scripts/learning.py --coverage [--replications A:B]   # learn-talos: z over disjoint demonstration sets
     python scripts/learning.py --data-check            # learn-talos: the demonstrations' own deviation (seconds)
+    python scripts/learning.py --sampler-check         # learn-planar: its demonstrations against HMC (2 min)
 
 learn-planar (three goals with unequal masses; goal positions, mixing weights and width unknown), from 50, 200 and
 1000 exact demonstrations: pinvi-learn (`pinvi.learning.learn`: warm-started VI updates of a mixture q and Adam
@@ -55,6 +56,7 @@ import _common as C  # noqa: E402
 from pinvi import solve  # noqa: E402
 from pinvi.distributions import GaussianMixture  # noqa: E402
 from pinvi.files import atomic_write_text, read_npz, save_npz  # noqa: E402
+from pinvi.evaluation.hmc import ess  # noqa: E402
 from pinvi.inference.starts import weighted_em  # noqa: E402
 from pinvi.learning import (Parameters, contrastive_divergence, held_out_log_likelihood, hmc_draws,  # noqa: E402
                             learn, log_likelihood_ratio, standard_errors)
@@ -71,7 +73,8 @@ FULL = dict(
     planar_learn=LEARN_PLANAR_SETTINGS, talos_learn=LEARN_TALOS_SETTINGS,     # the problems' own (info["learning"])
     talos_se=dict(chains=128, draws=300, warmup=100, n_leapfrog=16, metric=10_000),
     cd=dict(k=1, n_leapfrog=5, tune=200), hmc=dict(chains=32, n_leapfrog=16, warmup=500, pilot=1000, draws=4000),
-    gmm_components=[1, 2, 3, 5], gmm_reg=[1e-4, 1e-3, 1e-2, 3e-2, 1e-1], coverage={50: 8, 200: 3})
+    gmm_components=[1, 2, 3, 5], gmm_reg=[1e-4, 1e-3, 1e-2, 3e-2, 1e-1], coverage={50: 8, 200: 3},
+    sampler_check=dict(chains=64, draws=3000, warmup=300, n_leapfrog=12))
 QUICK = dict(
     seed=0, planar_sizes=[50], talos_sizes=[50], held_out=200, pool=10_000, n_is=5_000,
     planar_q=dict(components=16, evaluations=25_000, starts=128, climb_steps=40),
@@ -83,7 +86,8 @@ QUICK = dict(
                      burn_in=5, rewhiten_every=5),
     talos_se=dict(chains=8, draws=20, warmup=20, n_leapfrog=4, metric=500),
     cd=dict(k=1, n_leapfrog=5, tune=60), hmc=dict(chains=8, n_leapfrog=8, warmup=40, pilot=20, draws=40, extend=0, thin=1),
-    gmm_components=[1, 2], gmm_reg=[1e-3, 1e-2], coverage={20: 2})
+    gmm_components=[1, 2], gmm_reg=[1e-3, 1e-2], coverage={20: 2},
+    sampler_check=dict(chains=8, draws=50, warmup=20, n_leapfrog=6))
 
 
 def parser():
@@ -99,6 +103,8 @@ def parser():
                     help="learn-talos only: the coverage study on disjoint sets of the held-out draws")
     ap.add_argument("--data-check", action="store_true",
                     help="learn-talos only: how unusual the cached demonstrations are under the truth (no learner)")
+    ap.add_argument("--sampler-check", action="store_true",
+                    help="learn-planar only: the cached exact demonstrations against HMC within each mode")
     ap.add_argument("--replications", default=None, metavar="A:B",
                     help="with --coverage: run replications A to B − 1 only (default all)")
     return ap
@@ -391,6 +397,41 @@ def data_check(cfg, out, verbose):
     return rows
 
 
+def sampler_check(cfg, out, verbose):
+    """`--sampler-check`: are learn-planar's exact demonstrations (`planar_demonstrations`, rejection sampling from
+    a fitted mixture) drawn from p? Per mode, the end effector's mean offset from its goal in the cached
+    demonstrations against a long HMC run within the mode (`hmc_draws`: 64 chains started at the mode's
+    demonstrations, whitened by them; HMC does not leave the mode), z per coordinate (SE: the demonstrations' and
+    HMC's, by its ESS). In sampler-check.md/.csv."""
+    problem = learn_planar()
+    data = planar_data(problem, cfg, out, verbose)
+    X = np.asarray(data["X"], float)
+    goals = problem.info["truth"]["goal.means"]
+    E = end_effector(X)
+    lab = np.argmin(((E[:, None, :] - goals[None]) ** 2).sum(-1), axis=1)
+    sc = cfg["sampler_check"]
+    rows = []
+    for j in range(len(goals)):
+        Xj = X[lab == j]
+        rng = np.random.default_rng([cfg["seed"], 31, j])
+        x0 = Xj[rng.choice(len(Xj), size=min(sc["chains"], len(Xj)), replace=False)]
+        D, res = hmc_draws(problem.target, x0, sc["draws"], n_warmup=sc["warmup"], metric=Xj,
+                           n_leapfrog=sc["n_leapfrog"], seed=[cfg["seed"], 32, j])
+        off = end_effector(D.reshape(-1, D.shape[-1])).reshape(D.shape[0], D.shape[1], 2) - goals[j]
+        m_h, se_h = off.reshape(-1, 2).mean(axis=0), off.reshape(-1, 2).std(axis=0) / np.sqrt(ess(off))
+        d = E[lab == j] - goals[j]
+        m_d, se_d = d.mean(axis=0), d.std(axis=0, ddof=1) / np.sqrt(len(d))
+        z = (m_d - m_h) / np.hypot(se_d, se_h)
+        rows.append({"mode": j, "demonstrations": len(d), "demo offset x cm": 100 * m_d[0],
+                     "demo offset y cm": 100 * m_d[1], "HMC offset x cm": 100 * m_h[0], "HMC offset y cm": 100 * m_h[1],
+                     "z x": z[0], "z y": z[1], "HMC accept": float(np.mean(res.accept_stat))})
+        log(f"learn-planar mode {j}: demonstrations' offset {np.round(100 * m_d, 3)} cm, HMC {np.round(100 * m_h, 3)} "
+            f"cm, z {np.round(z, 2)}")
+    C.write_table(out, "sampler-check", rows, list(rows[0]), "learn-planar: the exact demonstrations against HMC "
+                  "within each mode", notes=[sampler_check.__doc__.split("\n\n")[0].replace("\n    ", " ")])
+    return rows
+
+
 def talos_study(cfg, methods, out, verbose):
     problem = learn_talos()
     target = problem.target
@@ -666,6 +707,8 @@ def main(argv=None):
     rows_all = []
     if args.data_check:
         return data_check(cfg, out, args.verbose)
+    if args.sampler_check:
+        return sampler_check(cfg, out, args.verbose)
     if args.coverage:
         specs = coverage_specs(cfg)
         rows, cov = coverage_study(cfg, parse_replications(args.replications, len(specs)), out, args.verbose)

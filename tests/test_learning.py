@@ -549,6 +549,11 @@ def test_learning_script_quick_mode(tmp_path):
     assert again["talos"] == data["talos"] and again["from_the_last_run"]["talos"] == data["command"]
     assert {r["method"] for r in again["planar"]} == {"truth", "pinvi"}
     assert "## learn-talos (from the last run)" in (tmp_path / "summary.md").read_text()
+    # --sampler-check: the cached demonstrations' mode offsets against HMC within each mode
+    check = mod.main(["--quick", "--sampler-check", "--out", str(tmp_path)])
+    assert [r["mode"] for r in check] == [0, 1, 2] and (tmp_path / "sampler-check.md").is_file()
+    assert all(np.isfinite(r["z x"]) and np.isfinite(r["z y"]) and 0.3 < r["HMC accept"] <= 1.0 for r in check)
+    assert sum(r["demonstrations"] for r in check) == len(mod.read_npz(tmp_path / "data" / "learn-planar.npz")["X"])
 
 
 def test_learning_script_coverage_quick(tmp_path):

@@ -253,6 +253,12 @@ class Parameters:
         values = self.values() if values is None else values
         return np.concatenate([np.ravel(values[n]) for n in self.names])
 
+    def flat_rows(self, per_row):
+        """{name: (N, *shape)} (per-row values, e.g. the scores of N configurations) as one (N, P) array, columns in
+        the order of `columns` (the batched `flat`)."""
+        N = len(next(iter(per_row.values())))
+        return np.concatenate([np.asarray(per_row[n], float).reshape(N, -1) for n in self.names], axis=1)
+
     def unflat(self, vector):
         """θ {name: array} from one vector in the order of `columns` (the inverse of `flat`)."""
         v = np.asarray(vector, dtype=float).reshape(-1)
@@ -469,7 +475,7 @@ def score_covariance(parameters, q=None, n=20_000, rng=None, free=False, chunk=2
     N = len(X)
     if free:
         S = parameters.free_grad({k: np.broadcast_to(v, (N,) + v.shape) for k, v in parameters.values().items()}, S)
-    F = np.concatenate([S[k].reshape(N, -1) for k in parameters.names], axis=1)
+    F = parameters.flat_rows(S)
     if draws is not None:                                 # plain draws of p: their covariance
         C = np.atleast_2d(np.cov(F.T))
         return C, float(np.min(chain_ess(F.reshape(D.shape[0], D.shape[1], -1)))) if D.ndim == 3 else float(N)

@@ -332,8 +332,7 @@ def talos_standard_errors(problem, params, q_hat, res, n, cfg):
 
 def free_z(params, est, true_flat, se_free):
     """z in the free coordinates: (φ̂ − φ)/SE(φ̂), φ = log θ for a width (the same as z for a real entry)."""
-    phi = [np.concatenate([np.ravel(v) for v in params.free(params.unflat(t)).values()]) for t in (est, true_flat)]
-    return (phi[0] - phi[1]) / se_free
+    return (params.flat(params.free(params.unflat(est))) - params.flat(params.free(params.unflat(true_flat)))) / se_free
 
 
 def talos_likelihood_ratios(problem, params, est, true_flat, res, q_hat, X, cfg):
@@ -368,8 +367,7 @@ def data_deviation(params, truth, X, X_ref):
     saved = params.values()
     params.set(truth)
     try:
-        F = [np.concatenate([v.reshape(len(A), -1) for v in (params.scores(A)[1][k] for k in params.names)], axis=1)
-             for A in (X, X_ref)]
+        F = [params.flat_rows(params.scores(A)[1]) for A in (X, X_ref)]
     finally:
         params.set(saved)
     info = np.atleast_2d(np.cov(F[1].T))
@@ -408,7 +406,7 @@ def sampler_check(cfg, out, verbose):
     X = np.asarray(data["X"], float)
     goals = problem.info["truth"]["goal.means"]
     E = end_effector(X)
-    lab = np.argmin(((E[:, None, :] - goals[None]) ** 2).sum(-1), axis=1)
+    lab = np.asarray(data["labels"], int)                   # the mode each demonstration was drawn in
     sc = cfg["sampler_check"]
     rows = []
     for j in range(len(goals)):
@@ -715,7 +713,8 @@ def main(argv=None):
         if rows is not None:
             cols = ["n", "replications", "within (all entries)", "mean z² (all entries)", "replications all within",
                     "z_free within (all entries)", "z_free mean z² (all entries)", "replications all within (free)",
-                    "z_data mean z² (all entries)", "corr(z, z_data)", "z_last within (all entries)", "z_last mean z² (all entries)", "mc noise / SE (median)"]
+                    "z_data mean z² (all entries)", "corr(z, z_data)", "z_last within (all entries)",
+                    "z_last mean z² (all entries)", "mc noise / SE (median)"]
             text = ["# learn-talos coverage", "", f"Command: `{results['command']}`", "", C.markdown_table(cov, cols),
                     "", C.markdown_table(cov, ["n"] + [k for k in cov[0] if k.startswith(("within θ", "mean z² θ",
                                                                                           "mean z_data² θ"))]),
@@ -737,7 +736,8 @@ def main(argv=None):
         rows, data, ll_true = talos_study(cfg, args.methods, out, args.verbose)
         rows_all += rows
         cols = ["method", "n"] + [k for k in rows[0] if k.startswith("θ:")]
-        cols += ["max_z", "within_2se", "max_abs_z_free", "max_abs_z_data", "max_abs_z_lr", "within_2se_lr", "max_z_is_se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
+        cols += ["max_z", "within_2se", "max_abs_z_free", "max_abs_z_data", "max_abs_z_lr", "within_2se_lr",
+                 "max_z_is_se", "heldout_ll", "heldout_ll_se", "ess", "seconds", "note"]
         allcols = list(dict.fromkeys(k for r in rows for k in r))
         C.write_table(out, "talos", rows, allcols, "learn-talos: gripper target and balance margin from HMC demonstrations",
                       notes=talos_notes(data, cfg))

@@ -655,12 +655,12 @@ class _QEstimator:
         return evaluations, neg_elbo
 
     def _q_state(self):
-        out = {f"model/{k}": v for k, v in model_state(self.q).items()}
+        out = model_state(self.q, "model/")
         out["refreshes"] = np.array(self.refreshes)
         return out
 
     def _load_q(self, state, where):
-        saved = model_from_state({k[6:]: v for k, v in state.items() if k.startswith("model/")}, where)
+        saved = model_from_state(state, where, "model/")
         if saved.family != self.q.family or saved.dim != self.q.dim:
             raise FileFormatError(f"cannot resume: {where} holds a {saved.family} model of dimension {saved.dim}")
         if saved.n_components != self.q.n_components:

@@ -6,6 +6,7 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
 from pinvi.errors import NonFiniteError
+from pinvi.files import FileFormatError
 from pinvi.distributions import BananaMixture, GaussianMixture, Mixture, load
 
 
@@ -458,3 +459,10 @@ def test_model_state_round_trip_is_bit_exact_for_every_family():
         assert type(back) is type(m)
         for k, v in m.params.items():
             np.testing.assert_array_equal(back.params[k], v)
+        # with a prefix, among other arrays of one file (a checkpoint, a cache): the other keys are ignored
+        fields = {**model_state(m, "q/"), "family": np.array("banana"), "X": np.zeros(3)}
+        assert set(model_state(m)) == {k[2:] for k in fields if k.startswith("q/")}
+        back = model_from_state(fields, "a cache", "q/")
+        assert type(back) is type(m) and all(np.array_equal(back.params[k], v) for k, v in m.params.items())
+    with pytest.raises(FileFormatError, match="a cache holds no model"):
+        model_from_state({"X": np.zeros(3)}, "a cache", "q/")

@@ -46,8 +46,9 @@ def load(path):
         raise FileFormatError(f"model file {str(path)!r}: its {family} fields do not fit together: {exc}") from None
 
 
-def model_state(model):
-    """Flat arrays that rebuild `model` exactly (`model_from_state`): family, structure, params, metadata."""
+def model_state(model, prefix=""):
+    """Flat arrays that rebuild `model` exactly (`model_from_state`): family, structure, params, metadata, each
+    key led by `prefix` (e.g. "model/", to keep a model among other arrays of one file)."""
     fields = {"family": np.array(model.family)}
     for key, value in model.structure().items():
         fields[f"structure:{key}"] = np.asarray(value)
@@ -55,11 +56,13 @@ def model_state(model):
         fields[f"param:{key}"] = value.copy()
     for key, value in model.metadata.items():
         fields[f"meta:{key}"] = np.asarray(value)
-    return fields
+    return {prefix + k: v for k, v in fields.items()}
 
 
-def model_from_state(fields, where="checkpoint"):
-    """The model stored by `model_state` (FileFormatError naming `where` if the fields are incomplete)."""
+def model_from_state(fields, where="checkpoint", prefix=""):
+    """The model stored by `model_state` with the same `prefix` among `fields` (other keys are ignored);
+    FileFormatError naming `where` if the fields are incomplete."""
+    fields = {k[len(prefix):]: v for k, v in fields.items() if k.startswith(prefix)}
     if "family" not in fields:
         raise FileFormatError(f"{where} holds no model (no 'family' field)")
     cls = family_class(str(fields["family"]), where)

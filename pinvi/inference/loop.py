@@ -132,7 +132,7 @@ def _snapshot(model):
 
 def _write_checkpoint(path, signature, model, rule, hooks, rng, history, step, evaluations, seconds,
                       start_evaluations, start_seconds):
-    fields = {f"model/{k}": v for k, v in model_state(model).items()}
+    fields = model_state(model, "model/")
     fields.update({f"rule/{k}": v for k, v in rule.state_dict().items()})
     for i, h in enumerate(hooks):
         fields.update({f"hook{i}/{k}": v for k, v in h.state_dict().items()})
@@ -145,7 +145,7 @@ def read_checkpoint(path, signature=None):
     its format and, if `signature` is given, that it belongs to the same run (CheckpointError otherwise)."""
     data, stored, history, rng_state, progress = read_checkpoint_file(path, CHECKPOINT_FORMAT, signature)
     where = f"checkpoint {str(path)!r}"
-    model = model_from_state({k[6:]: v for k, v in data.items() if k.startswith("model/")}, where)
+    model = model_from_state(data, where, "model/")
     return {"model": model, "signature": stored, "rule": {k[5:]: v for k, v in data.items() if k.startswith("rule/")},
             "hooks": data, "history": history, "rng_state": rng_state, "progress": progress}
 

@@ -3,9 +3,9 @@
     python scripts/learning.py                         # the full study: learn-planar and learn-talos
     python scripts/learning.py --quick --out DIR       # CI size (both problems, small), about a minute
     python scripts/learning.py --problems learn-planar --seed 1
-    python scripts/learning.py --coverage [--replications A:B]   # learn-talos: z over disjoint demonstration sets
+    python scripts/learning.py --coverage [--problems P] [--replications A:B]   # the acceptance on disjoint sets
     python scripts/learning.py --data-check            # learn-talos: the demonstrations' own deviation (seconds)
-    python scripts/learning.py --sampler-check         # learn-planar: its demonstrations against HMC (2 min)
+    python scripts/learning.py --sampler-check         # learn-planar: its exact sampler against HMC (2 min)
 
 learn-planar (three goals with unequal masses; goal positions, mixing weights and width unknown), from 50, 200 and
 1000 exact demonstrations: pinvi-learn (`pinvi.learning.learn`: warm-started VI updates of a mixture q and Adam
@@ -32,7 +32,10 @@ there), each a replication of the acceptance "every learned parameter within two
 share of |z| ≤ 2 (0.954 if calibrated) and the mean z² (1); also the learner's Monte-Carlo noise (the spread of θ
 over its last 100 iterations, in SE) and z of its last iterate instead of the tail average θ̂. `--replications A:B` runs replications A to B − 1 (processes in parallel share OUT/coverage/, one JSON
 file per replication, reused when present); the tables (coverage.csv/.md, coverage-summary.md) and the figure
-(coverage.png: z per parameter and replication) are written once all are there.
+(coverage.png: z per parameter and replication) are written once all are there. For learn-planar (pinvi) the
+same on 5 disjoint sets of 200 of its held-out exact draws, each a replication of the acceptance "every goal within
+1 cm and every mode mass within 0.05": the goal errors in SE, and the chance that an efficient estimator meets
+"within 1 cm" with these SE (planar-coverage.csv/.md, planar-coverage-summary.md, planar-coverage.png).
 
 Fits (the q of every θ) use `pinvi.solve` with the problem's recipe. The demonstrations are cached in
 OUT/data/ (reused when the settings match). Outputs in --out (default results/learning): planar.csv/.md,
@@ -54,7 +57,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 from pinvi import solve  # noqa: E402
-from pinvi.distributions import GaussianMixture  # noqa: E402
+from pinvi.distributions import GaussianMixture, model_from_state, model_state  # noqa: E402
 from pinvi.files import atomic_write_text, read_npz, save_npz  # noqa: E402
 from pinvi.evaluation.hmc import ess  # noqa: E402
 from pinvi.inference.starts import weighted_em  # noqa: E402
@@ -66,6 +69,7 @@ from pinvi.problems.learning import (LEARN_PLANAR_SETTINGS, LEARN_TALOS_SETTINGS
                                      talos_demonstrations)
 
 PROBLEMS = ("learn-planar", "learn-talos")
+GOAL_CM, MASS_ERR = 1.0, 0.05             # learn-planar's acceptance at 200 demonstrations (issue 12)
 METHODS = ("pinvi", "cd", "pcd")
 FULL = dict(
     seed=0, planar_sizes=[50, 200, 1000], talos_sizes=[50, 200], held_out=1000, pool=1_000_000, n_is=100_000,
@@ -74,7 +78,7 @@ FULL = dict(
     talos_se=dict(chains=128, draws=300, warmup=100, n_leapfrog=16, metric=10_000),
     cd=dict(k=1, n_leapfrog=5, tune=200), hmc=dict(chains=32, n_leapfrog=16, warmup=500, pilot=1000, draws=4000),
     gmm_components=[1, 2, 3, 5], gmm_reg=[1e-4, 1e-3, 1e-2, 3e-2, 1e-1], coverage={50: 8, 200: 3},
-    sampler_check=dict(chains=64, draws=3000, warmup=300, n_leapfrog=12))
+    planar_coverage={200: 5}, sampler_check=dict(chains=64, draws=3000, warmup=300, n_leapfrog=12))
 QUICK = dict(
     seed=0, planar_sizes=[50], talos_sizes=[50], held_out=200, pool=10_000, n_is=5_000,
     planar_q=dict(components=16, evaluations=25_000, starts=128, climb_steps=40),
@@ -87,7 +91,7 @@ QUICK = dict(
     talos_se=dict(chains=8, draws=20, warmup=20, n_leapfrog=4, metric=500),
     cd=dict(k=1, n_leapfrog=5, tune=60), hmc=dict(chains=8, n_leapfrog=8, warmup=40, pilot=20, draws=40, extend=0, thin=1),
     gmm_components=[1, 2], gmm_reg=[1e-3, 1e-2], coverage={20: 2},
-    sampler_check=dict(chains=8, draws=50, warmup=20, n_leapfrog=6))
+    planar_coverage={20: 2}, sampler_check=dict(chains=8, draws=50, warmup=20, n_leapfrog=6))
 
 
 def parser():
@@ -100,7 +104,7 @@ def parser():
     ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     ap.add_argument("--verbose", action="store_true", help="the fits' and learners' progress lines")
     ap.add_argument("--coverage", action="store_true",
-                    help="learn-talos only: the coverage study on disjoint sets of the held-out draws")
+                    help="the coverage study of each problem in --problems on disjoint sets of its held-out draws")
     ap.add_argument("--data-check", action="store_true",
                     help="learn-talos only: how unusual the cached demonstrations are under the truth (no learner)")
     ap.add_argument("--sampler-check", action="store_true",
@@ -115,13 +119,14 @@ def log(msg):
 
 
 # ------------------------------------------------------------------------------------------ the demonstrations
-def cached(path, settings, make):
-    """The arrays of `path` if it was made with the same settings, else make() -> dict of arrays, saved there."""
+def cached(path, settings, make, required=()):
+    """The arrays of `path` if it was made with the same settings and holds the `required` keys, else make() ->
+    dict of arrays, saved there."""
     key = json.dumps(settings, sort_keys=True)
     if path.is_file():
         try:
             data = read_npz(path, required=("settings",))
-            if str(data["settings"]) == key:
+            if str(data["settings"]) == key and all(k in data for k in required):
                 log(f"demonstrations from the cache {path}")
                 return data
         except ValueError:
@@ -154,10 +159,10 @@ def planar_data(problem, cfg, out, verbose):
             f"{np.round(rep['acceptance'], 4)}, envelope violations {rep['violations']}")
         return {"X": X, "labels": labels, "masses": rep["masses"], "masses_stderr": rep["masses_stderr"],
                 "acceptance": rep["acceptance"], "violations": rep["violations"], "draws": np.array(rep["draws"]),
-                "envelope_rise": rep["envelope_rise"],
+                "envelope_rise": rep["envelope_rise"], "log_envelope": rep["log_envelope"],
                 "pool_ess": np.array(rep["pool_ess"]), "outside": np.array(rep["outside"]),
-                "counts": rep["counts"], "seconds": np.array(time.perf_counter() - t)}
-    return cached(out / "data" / "learn-planar.npz", settings, make)
+                "counts": rep["counts"], "seconds": np.array(time.perf_counter() - t), **model_state(q, "q/")}
+    return cached(out / "data" / "learn-planar.npz", settings, make, required=("log_envelope", "q/family"))
 
 
 def talos_data(problem, cfg, out, verbose):
@@ -221,6 +226,33 @@ def run_method(method, problem, X, theta0, cfg, learn_cfg, seed, verbose, out, t
 
 
 # ------------------------------------------------------------------------------------------ learn-planar
+def planar_estimate(problem, res, counts, true_masses, cfg, tag, verbose):
+    """θ̂ of a learn-planar run against the truth: goal errors (the learned goals matched to the true ones) with
+    their SE s/√n_j (counts: the demonstrations per mode), weights, width, and the mode masses of p(· | θ̂) by
+    importance sampling with a mixture fitted afresh to p̃(· | θ̂). Returns (columns, goals, masses, that mixture)."""
+    truth = problem.info["truth"]
+    th = res.values
+    perm = match_goals(th["goal.means"], truth["goal.means"])
+    g, w = th["goal.means"][perm], th["goal.weights"][perm]
+    q_hat, _ = fit(problem, cfg["seed"], cfg["planar_q"], f"{tag} θ̂", verbose)
+    m = goal_masses(problem.target, q_hat, g, n=cfg["n_is"], rng=np.random.default_rng([cfg["seed"], 12]))
+    diff = g - truth["goal.means"]
+    err = np.linalg.norm(diff, axis=1)
+    se_goal = float(truth["goal.std"]) / np.sqrt(np.maximum(counts, 1))
+    est = {**{f"goal{j}_err_cm": 100 * err[j] for j in range(3)}, **{f"goal{j}_se_cm": 100 * se_goal[j] for j in range(3)},
+           **{f"z goal{j} {a}": diff[j, i] / se_goal[j] for j in range(3) for i, a in enumerate("xy")},
+           "goal_err_max_cm": 100 * float(err.max()),
+           **{f"w{j}": w[j] for j in range(3)}, "weight_err_max": float(np.max(np.abs(w - truth["goal.weights"]))),
+           "std": float(th["goal.std"]), "std_err": abs(float(th["goal.std"]) - float(truth["goal.std"])),
+           **{f"mass{j}": m["masses"][j] for j in range(3)}, **{f"mass{j}_se": m["stderr"][j] for j in range(3)},
+           "mass_err_max": float(np.max(np.abs(m["masses"] - true_masses))),
+           **{f"count{j}": int(counts[j]) for j in range(3)}}
+    log(f"{tag}: goal errors {np.round(100 * err, 2)} cm (SE {np.round(100 * se_goal, 2)}), weights "
+        f"{np.round(w, 3)}, std {float(th['goal.std']):.4f}, masses {np.round(m['masses'], 3)} (true "
+        f"{np.round(true_masses, 3)})")
+    return est, g, m["masses"], q_hat
+
+
 def planar_study(cfg, methods, out, verbose):
     problem = learn_planar()
     target = problem.target
@@ -248,36 +280,17 @@ def planar_study(cfg, methods, out, verbose):
             tag = f"learn-planar_{method}_n{n}"
             res = run_method(method, problem, X, theta0, {**cfg, "q": cfg["planar_q"]}, cfg["planar_learn"],
                              cfg["seed"], verbose, out, tag)
-            th = res.values
-            perm = match_goals(th["goal.means"], truth["goal.means"])
-            g = th["goal.means"][perm]
-            w = th["goal.weights"][perm]
-            q_hat, _ = fit(problem, cfg["seed"], cfg["planar_q"], f"{tag} θ̂", verbose)
-            m = goal_masses(target, q_hat, g, n=cfg["n_is"], rng=np.random.default_rng([cfg["seed"], 12]))
+            est, g, masses, q_hat = planar_estimate(problem, res, counts, true_masses, cfg, tag, verbose)
             ll = held_out_log_likelihood(target, X_test, q_hat, n=cfg["n_is"],
                                          rng=np.random.default_rng([cfg["seed"], 13]))
-            err = np.linalg.norm(g - truth["goal.means"], axis=1)
-            se_goal = float(truth["goal.std"]) / np.sqrt(np.maximum(counts, 1))
             row = {"problem": "learn-planar", "method": method if method == "pinvi" else
-                   (f"cd-{cfg['cd']['k']}" if method == "cd" else "pcd"), "n": n,
-                   **{f"goal{j}_err_cm": 100 * err[j] for j in range(3)},
-                   **{f"goal{j}_se_cm": 100 * se_goal[j] for j in range(3)},
-                   "goal_err_max_cm": 100 * float(err.max()),
-                   **{f"w{j}": w[j] for j in range(3)}, "weight_err_max": float(np.max(np.abs(w - truth["goal.weights"]))),
-                   "std": float(th["goal.std"]), "std_err": abs(float(th["goal.std"]) - float(truth["goal.std"])),
-                   **{f"mass{j}": m["masses"][j] for j in range(3)},
-                   **{f"mass{j}_se": m["stderr"][j] for j in range(3)},
-                   "mass_err_max": float(np.max(np.abs(m["masses"] - true_masses))),
-                   **{f"count{j}": int(counts[j]) for j in range(3)},
+                   (f"cd-{cfg['cd']['k']}" if method == "cd" else "pcd"), "n": n, **est,
                    "heldout_ll": ll["mean"], "heldout_ll_se": ll["log_z_stderr"], "ess": ll["ess"],
                    "iterations": res.iterations, "evaluations": res.evaluations, "seconds": res.seconds,
                    "status": res.status}
             rows.append(row)
-            figure["runs"][(n, row["method"])] = (g, m["masses"])
-            log(f"{tag}: goal errors {np.round(100 * err, 2)} cm (SE {np.round(100 * se_goal, 2)}), weights "
-                f"{np.round(w, 3)}, std {float(th['goal.std']):.4f}, masses {np.round(m['masses'], 3)} (true "
-                f"{np.round(true_masses, 3)}), held-out log-lik {ll['mean']:.3f} ± {ll['log_z_stderr']:.3f} "
-                f"(truth {ll_true['mean']:.3f})")
+            figure["runs"][(n, row["method"])] = (g, masses)
+            log(f"{tag}: held-out log-lik {ll['mean']:.3f} ± {ll['log_z_stderr']:.3f} (truth {ll_true['mean']:.3f})")
     params.set(truth)
     return rows, figure, data, ll_true
 
@@ -397,12 +410,17 @@ def data_check(cfg, out, verbose):
 
 def sampler_check(cfg, out, verbose):
     """`--sampler-check`: are learn-planar's exact demonstrations (`planar_demonstrations`, rejection sampling from
-    a fitted mixture) drawn from p? Per mode, the end effector's mean offset from its goal in the cached
-    demonstrations against a long HMC run within the mode (`hmc_draws`: 64 chains started at the mode's
-    demonstrations, whitened by them; HMC does not leave the mode), z per coordinate (SE: the demonstrations' and
-    HMC's, by its ESS). In sampler-check.md/.csv."""
+    a fitted mixture q) drawn from p? Per mode, a long HMC run within the mode (`hmc_draws`: 64 chains started at
+    the mode's demonstrations, whitened by them; HMC does not leave the mode) measures two things. (1) The
+    sampler's own error, with no demonstration involved: rejection under the final envelope M draws
+    r ∝ q·min(p̃/q, M), so its deficit is the share of p's mass where p̃/q > M, m = E_p[(1 − M q/p̃)⁺] (total
+    variation from p ≤ m/(1 − m)), and its bias on the end effector's mean offset from the goal is
+    E_p[f c]/E_p[c] − E_p[f] with c = min(1, M q/p̃), both by the HMC draws. (2) The demonstrations' mean offset
+    against HMC's, z per coordinate (SE: the demonstrations' and HMC's, by its ESS): the sampler's bias plus the
+    data's chance deviation. In sampler-check.md/.csv."""
     problem = learn_planar()
     data = planar_data(problem, cfg, out, verbose)
+    q = model_from_state(data, f"the demonstrations' cache in {out / 'data'}", "q/")
     X = np.asarray(data["X"], float)
     goals = problem.info["truth"]["goal.means"]
     E = end_effector(X)
@@ -415,16 +433,23 @@ def sampler_check(cfg, out, verbose):
         x0 = Xj[rng.choice(len(Xj), size=min(sc["chains"], len(Xj)), replace=False)]
         D, res = hmc_draws(problem.target, x0, sc["draws"], n_warmup=sc["warmup"], metric=Xj,
                            n_leapfrog=sc["n_leapfrog"], seed=[cfg["seed"], 32, j])
-        off = end_effector(D.reshape(-1, D.shape[-1])).reshape(D.shape[0], D.shape[1], 2) - goals[j]
+        D2 = D.reshape(-1, D.shape[-1])
+        off = end_effector(D2).reshape(D.shape[0], D.shape[1], 2) - goals[j]
         m_h, se_h = off.reshape(-1, 2).mean(axis=0), off.reshape(-1, 2).std(axis=0) / np.sqrt(ess(off))
+        c = np.exp(np.minimum(0.0, data["log_envelope"][j] - (np.asarray(problem.target.log_prob(D2)) - q.log_prob(D2))))
+        deficit = 1.0 - float(np.mean(c))
+        bias = (c @ off.reshape(-1, 2)) / np.sum(c) - m_h
         d = E[lab == j] - goals[j]
         m_d, se_d = d.mean(axis=0), d.std(axis=0, ddof=1) / np.sqrt(len(d))
         z = (m_d - m_h) / np.hypot(se_d, se_h)
         rows.append({"mode": j, "demonstrations": len(d), "demo offset x cm": 100 * m_d[0],
                      "demo offset y cm": 100 * m_d[1], "HMC offset x cm": 100 * m_h[0], "HMC offset y cm": 100 * m_h[1],
-                     "z x": z[0], "z y": z[1], "HMC accept": float(np.mean(res.accept_stat))})
+                     "z x": z[0], "z y": z[1], "p-mass above the envelope": deficit,
+                     "p-share of HMC draws above": float(np.mean(c < 1)), "sampler bias x cm": 100 * bias[0],
+                     "sampler bias y cm": 100 * bias[1], "HMC accept": float(np.mean(res.accept_stat))})
         log(f"learn-planar mode {j}: demonstrations' offset {np.round(100 * m_d, 3)} cm, HMC {np.round(100 * m_h, 3)} "
-            f"cm, z {np.round(z, 2)}")
+            f"cm, z {np.round(z, 2)}; the sampler's deficit {deficit:.2e} of p's mass, its bias "
+            f"{np.round(100 * bias, 4)} cm")
     C.write_table(out, "sampler-check", rows, list(rows[0]), "learn-planar: the exact demonstrations against HMC "
                   "within each mode", notes=[sampler_check.__doc__.split("\n\n")[0].replace("\n    ", " ")])
     return rows
@@ -495,10 +520,11 @@ def talos_study(cfg, methods, out, verbose):
 
 
 # ------------------------------------------------------------------------------------------ coverage
-def coverage_specs(cfg):
-    """The replications of the coverage study: (n, r, rows of the held-out draws), disjoint, in order of size."""
+def coverage_specs(cfg, key="coverage"):
+    """The replications of a coverage study (cfg[key]: {size: count}): (n, r, rows of the held-out draws),
+    disjoint, in order of size."""
     specs, start = [], 0
-    for n, reps in sorted((int(k), int(v)) for k, v in cfg["coverage"].items()):
+    for n, reps in sorted((int(k), int(v)) for k, v in cfg[key].items()):
         for r in range(reps):
             specs.append((n, r, slice(start, start + n)))
             start += n
@@ -570,9 +596,35 @@ def coverage_summary(rows, cols):
     return out
 
 
+def replications(specs, which, folder, run_one):
+    """Run the replications `which` of `specs` ((n, r, rows)): run_one(n, r, rows) -> dict, written to
+    folder/rep-n<N>-<r>.json (skipped when there, so that processes in parallel can share the folder). Returns the
+    rows of every replication, in order, once all are there, else None."""
+    folder.mkdir(exist_ok=True)
+    for i in which:
+        n, r, rows = specs[i]
+        path = folder / f"rep-n{n}-{r}.json"
+        if path.is_file():
+            log(f"{folder.name} n={n} replication {r}: from {path}")
+            continue
+        atomic_write_text(path, json.dumps(run_one(n, r, rows), indent=1, default=lambda o: np.asarray(o).tolist()))
+    paths = [folder / f"rep-n{n}-{r}.json" for n, r, _ in specs]
+    if not all(p.is_file() for p in paths):
+        log(f"{folder.name}: {sum(p.is_file() for p in paths)} of {len(paths)} replications done; the table waits "
+            "for all")
+        return None
+    out = []
+    for p in paths:
+        try:
+            out.append(json.loads(p.read_text()))
+        except ValueError as exc:
+            raise SystemExit(f"learning.py: {p} is not a replication's JSON ({exc}); delete it to re-run it")
+    return out
+
+
 def coverage_study(cfg, which, out, verbose):
-    """The replications `which` of `coverage_specs` (each written to OUT/coverage/rep-n<N>-<r>.json, skipped when
-    there), then, if every replication is there, the table. Returns (rows, summary) or (None, None)."""
+    """learn-talos: the replications `which` of `coverage_specs` (OUT/coverage/rep-n<N>-<r>.json, `replications`),
+    then, if every replication is there, the table. Returns (rows, summary) or (None, None)."""
     problem = learn_talos()
     data = talos_data(problem, cfg, out, verbose)
     X_held = data["X"][max(cfg["talos_sizes"]):]
@@ -580,27 +632,17 @@ def coverage_study(cfg, which, out, verbose):
     true_flat = params.flat(problem.info["truth"])
     cols = params.columns()
     d = out / "coverage"
-    d.mkdir(exist_ok=True)
     specs = coverage_specs(cfg)
-    for i in which:
-        n, r, rows = specs[i]
-        path = d / f"rep-n{n}-{r}.json"
-        if path.is_file():
-            log(f"coverage n={n} replication {r}: from {path}")
-            continue
+
+    def run_one(n, r, rows):
         row = coverage_replication(problem, params, true_flat, X_held[rows], n, r, cfg, d, verbose)
-        atomic_write_text(path, json.dumps(row, indent=1, default=lambda o: np.asarray(o).tolist()))
         log(f"coverage n={n} replication {r}: z {np.round([row[f'z {c}'] for c in cols], 2)}")
-    paths = [d / f"rep-n{n}-{r}.json" for n, r, _ in specs]
-    if not all(p.is_file() for p in paths):
-        log(f"coverage: {sum(p.is_file() for p in paths)} of {len(paths)} replications done; the table waits for all")
+        return row
+    done = replications(specs, which, d, run_one)
+    if done is None:
         return None, None
     rows = []
-    for p, (n, r, sl) in zip(paths, specs):
-        try:
-            row = json.loads(p.read_text())
-        except ValueError as exc:
-            raise SystemExit(f"learning.py: {p} is not a replication's JSON ({exc}); delete it to re-run it")
+    for row, (n, r, sl) in zip(done, specs):
         rest = np.ones(len(X_held), bool)
         rest[sl] = False                          # the data's own deviation against the other held-out draws
         z_data = data_deviation(params, problem.info["truth"], X_held[sl], X_held[rest])[1]
@@ -611,6 +653,149 @@ def coverage_study(cfg, which, out, verbose):
                   notes=coverage_notes(cfg))
     coverage_figure(rows, cols, out / "coverage.png")
     return rows, summary
+
+
+def planar_coverage_study(cfg, which, out, verbose):
+    """learn-planar: the acceptance (every goal within GOAL_CM of the truth and every mode mass within MASS_ERR)
+    replicated on disjoint sets of the held-out exact draws (cfg["planar_coverage"]; OUT/planar-coverage/,
+    `replications`), with pinvi and the problem's settings as in the main study. Per replication the goal errors,
+    z per goal coordinate (error / (s/√n_j)), the mode-mass errors, and the chance of "within GOAL_CM" for an
+    efficient estimator with these SE, Π_j (1 − exp(−GOAL_CM²/(2 SE_j²))) (its error per coordinate normal with
+    SE_j). Returns (rows, summary) or (None, None)."""
+    problem = learn_planar()
+    data = planar_data(problem, cfg, out, verbose)
+    n_train = max(cfg["planar_sizes"])
+    X_held, lab_held = data["X"][n_train:], np.asarray(data["labels"][n_train:], int)
+    true_masses = np.asarray(data["masses"], float)
+    d = out / "planar-coverage"
+    specs = coverage_specs(cfg, "planar_coverage")
+
+    def run_one(n, r, rows):
+        tag = f"planar-coverage_n{n}_r{r}"
+        X, counts = X_held[rows], np.bincount(lab_held[rows], minlength=3)
+        res = run_method("pinvi", problem, X, problem.info["initial"](problem, X), {**cfg, "q": cfg["planar_q"]},
+                         cfg["planar_learn"], cfg["seed"], verbose, d, tag)
+        est = planar_estimate(problem, res, counts, true_masses, cfg, tag, verbose)[0]
+        se = np.array([est[f"goal{j}_se_cm"] for j in range(3)])
+        goals_ok = est["goal_err_max_cm"] <= GOAL_CM
+        masses_ok = est["mass_err_max"] <= MASS_ERR
+        return {"n": n, "replication": r, **est, "goals within": bool(goals_ok), "masses within": bool(masses_ok),
+                "accepted": bool(goals_ok and masses_ok),
+                "chance of goals within (efficient)": float(np.prod(1 - np.exp(-GOAL_CM**2 / (2 * se**2)))),
+                "seconds": res.seconds, "status": res.status}
+    rows = replications(specs, which, d, run_one)
+    if rows is None:
+        return None, None
+    std_cm = 100 * float(problem.info["truth"]["goal.std"])
+    ideal = {n: acceptance_chance(n, true_masses, std_cm) for n in {r["n"] for r in rows}}
+    summary = []
+    for n in sorted({r["n"] for r in rows}) + ["all"]:
+        sel = [r for r in rows if n == "all" or r["n"] == n]
+        Z = np.array([[r[f"z goal{j} {a}"] for j in range(3) for a in "xy"] for r in sel])
+        summary.append({"n": n, "replications": len(sel),
+                        "goals within": float(np.mean([r["goals within"] for r in sel])),
+                        "chance (efficient)": float(np.mean([r["chance of goals within (efficient)"] for r in sel])),
+                        "masses within": float(np.mean([r["masses within"] for r in sel])),
+                        "accepted": float(np.mean([r["accepted"] for r in sel])),
+                        **{f"goal{j} within": float(np.mean([r[f"goal{j}_err_cm"] <= GOAL_CM for r in sel]))
+                           for j in range(3)},
+                        "mean z² (goal coordinates)": float(np.mean(Z**2)),
+                        "|z| ≤ 2 (goal coordinates)": float(np.mean(np.abs(Z) <= 2)),
+                        "largest mass error": float(max(r["mass_err_max"] for r in sel)),
+                        **{f"ideal learner: {k}": float(np.mean([ideal[r["n"]][k] for r in sel]))
+                           for k in ("goals", "masses", "both")}})
+    C.write_table(out, "planar-coverage", rows, list(dict.fromkeys(k for r in rows for k in r)),
+                  "learn-planar coverage: the acceptance on disjoint sets of exact demonstrations",
+                  notes=planar_coverage_notes(cfg))
+    planar_coverage_figure(rows, problem.info["truth"]["goal.means"], out / "planar-coverage.png")
+    return rows, summary
+
+
+def acceptance_chance(n, masses, std_cm, goal_cm=GOAL_CM, mass_err=MASS_ERR):
+    """The chance that an ideal learner meets learn-planar's acceptance from n exact demonstrations: the counts per
+    mode multinomial(n, masses) (enumerated), its mode masses the data's mode fractions (the MLE of free weights
+    for separated modes), each goal's error normal with SE std/√n_j per coordinate (no goal without a draw).
+    Returns {"goals": P(every goal within goal_cm), "masses": P(every mass within mass_err), "both": P(both)}."""
+    from scipy.stats import multinomial
+    C = np.array([(a, b, n - a - b) for a in range(n + 1) for b in range(n + 1 - a)])
+    pm = multinomial.pmf(C, n, np.asarray(masses, float) / np.sum(masses))
+    goals = np.prod(np.where(C > 0, 1 - np.exp(-goal_cm**2 * np.maximum(C, 1) / (2 * std_cm**2)), 0.0), axis=1)
+    within = np.all(np.abs(C / n - masses) <= mass_err, axis=1)
+    return {"goals": float(pm @ goals), "masses": float(pm @ within), "both": float(pm @ (goals * within))}
+
+
+def planar_coverage_figure(rows, goals, path):
+    """Per goal, every replication's error vector (cm) against the GOAL_CM circle and the 2-SE circle."""
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 3, figsize=(9, 3.2))
+    t = np.linspace(0, 2 * np.pi, 200)
+    for j, ax in enumerate(axes):
+        E = np.array([[r[f"z goal{j} {a}"] * r[f"goal{j}_se_cm"] for a in "xy"] for r in rows])
+        se = float(np.mean([r[f"goal{j}_se_cm"] for r in rows]))
+        ax.plot(GOAL_CM * np.cos(t), GOAL_CM * np.sin(t), "k-", lw=1, label=f"{GOAL_CM:g} cm")
+        ax.plot(2 * se * np.cos(t), 2 * se * np.sin(t), "k:", lw=1, label="2 SE (mean)")
+        inside = np.linalg.norm(E, axis=1) <= GOAL_CM
+        ax.scatter(E[:, 0], E[:, 1], s=16, c=np.where(inside, "C0", "C3"))
+        ax.set_aspect("equal")
+        ax.set_title(f"goal {j} {np.round(goals[j], 2).tolist()}: {inside.sum()} of {len(E)} within", fontsize=8)
+        ax.set_xlabel("error x (cm)", fontsize=8)
+        ax.tick_params(labelsize=7)
+        if j == 0:
+            ax.set_ylabel("error y (cm)", fontsize=8)
+            ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle(f"learn-planar: {len(rows)} disjoint sets of {rows[0]['n']} exact demonstrations; "
+                 f"{np.mean([r['goals within'] for r in rows]):.0%} with every goal within {GOAL_CM:g} cm "
+                 f"(an efficient estimator: {np.mean([r['chance of goals within (efficient)'] for r in rows]):.0%})",
+                 fontsize=8)
+    C.save_figure(fig, path)
+
+
+def planar_coverage_notes(cfg):
+    return [f"Replications: disjoint sets of the held-out exact draws (sizes × count {cfg['planar_coverage']}), each "
+            "learned by pinvi from the problem's θ₀ with its settings (the main study's learner).",
+            f"Acceptance per replication: every goal within {GOAL_CM:g} cm and every mode mass within {MASS_ERR:g} "
+            "of the truth.",
+            "z goal j x/y: the goal's error per coordinate in SE = s/√n_j (n_j: the replication's demonstrations "
+            "of mode j): mean z² 1 and |z| ≤ 2 in 0.954 for an efficient estimator.",
+            f"chance (efficient): Π_j (1 − exp(−{GOAL_CM:g}²/(2 SE_j²))), the probability that an estimator with "
+            "normal errors of exactly these SE puts every goal within the distance (Rayleigh per goal).",
+            "ideal learner: the chance of the acceptance for a learner as good as the data allow, before the data are "
+            "drawn (`acceptance_chance`: counts per mode multinomial with the true masses, the masses learned as the "
+            "data's mode fractions, each goal's error normal with SE s/√n_j); the share of replications accepted "
+            "estimates the same chance for pinvi."]
+
+
+def coverage_main(args, cfg, out, command, t0):
+    """`--coverage`: the coverage study of each problem in --problems (its `--replications`); the summaries in
+    coverage-summary.md (learn-talos) and planar-coverage-summary.md. Returns the rows of the finished studies."""
+    machine = f"{platform.machine()}, Python {platform.python_version()}, NumPy {np.__version__}"
+    done = []
+    if "learn-talos" in args.problems:
+        specs = coverage_specs(cfg)
+        rows, cov = coverage_study(cfg, parse_replications(args.replications, len(specs)), out, args.verbose)
+        if rows is not None:
+            cols = ["n", "replications", "within (all entries)", "mean z² (all entries)", "replications all within",
+                    "z_free within (all entries)", "z_free mean z² (all entries)", "replications all within (free)",
+                    "z_data mean z² (all entries)", "corr(z, z_data)", "z_last within (all entries)",
+                    "z_last mean z² (all entries)", "mc noise / SE (median)"]
+            per = ["n"] + [k for k in cov[0] if k.startswith(("within θ", "mean z² θ", "mean z_data² θ"))]
+            text = ["# learn-talos coverage", "", f"Command: `{command}`", "", C.markdown_table(cov, cols), "",
+                    C.markdown_table(cov, per), "", *[f"- {n}" for n in coverage_notes(cfg)], "",
+                    f"Total {time.perf_counter() - t0:.0f} s on {machine}."]
+            atomic_write_text(out / "coverage-summary.md", "\n".join(text) + "\n")
+            log(f"coverage: done; {out / 'coverage-summary.md'}")
+            done += rows
+    if "learn-planar" in args.problems:
+        specs = coverage_specs(cfg, "planar_coverage")
+        rows, cov = planar_coverage_study(cfg, parse_replications(args.replications, len(specs)), out, args.verbose)
+        if rows is not None:
+            text = ["# learn-planar coverage", "", f"Command: `{command}`", "", C.markdown_table(cov, list(cov[0])),
+                    "", *[f"- {n}" for n in planar_coverage_notes(cfg)], "",
+                    f"Total {time.perf_counter() - t0:.0f} s on {machine}."]
+            atomic_write_text(out / "planar-coverage-summary.md", "\n".join(text) + "\n")
+            log(f"planar coverage: done; {out / 'planar-coverage-summary.md'}")
+            done += [{"problem": "learn-planar", **r} for r in rows]
+    return done
 
 
 def coverage_figure(rows, cols, path):
@@ -708,21 +893,7 @@ def main(argv=None):
     if args.sampler_check:
         return sampler_check(cfg, out, args.verbose)
     if args.coverage:
-        specs = coverage_specs(cfg)
-        rows, cov = coverage_study(cfg, parse_replications(args.replications, len(specs)), out, args.verbose)
-        if rows is not None:
-            cols = ["n", "replications", "within (all entries)", "mean z² (all entries)", "replications all within",
-                    "z_free within (all entries)", "z_free mean z² (all entries)", "replications all within (free)",
-                    "z_data mean z² (all entries)", "corr(z, z_data)", "z_last within (all entries)",
-                    "z_last mean z² (all entries)", "mc noise / SE (median)"]
-            text = ["# learn-talos coverage", "", f"Command: `{results['command']}`", "", C.markdown_table(cov, cols),
-                    "", C.markdown_table(cov, ["n"] + [k for k in cov[0] if k.startswith(("within θ", "mean z² θ",
-                                                                                          "mean z_data² θ"))]),
-                    "", *[f"- {n}" for n in coverage_notes(cfg)], "",
-                    f"Total {time.perf_counter() - t0:.0f} s on {results['machine']}."]
-            atomic_write_text(out / "coverage-summary.md", "\n".join(text) + "\n")
-            log(f"coverage: done; {out / 'coverage-summary.md'}")
-        return rows or []
+        return coverage_main(args, cfg, out, results["command"], t0)
     if "learn-planar" in args.problems:
         rows, figure, data, ll_true = planar_study(cfg, args.methods, out, args.verbose)
         rows_all += rows

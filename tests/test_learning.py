@@ -553,6 +553,9 @@ def test_learning_script_quick_mode(tmp_path):
     check = mod.main(["--quick", "--sampler-check", "--out", str(tmp_path)])
     assert [r["mode"] for r in check] == [0, 1, 2] and (tmp_path / "sampler-check.md").is_file()
     assert all(np.isfinite(r["z x"]) and np.isfinite(r["z y"]) and 0.3 < r["HMC accept"] <= 1.0 for r in check)
+    # the sampler's deficit E_p[1 − c] (c = min(1, M q/p̃) ≤ 1) is at most the share of HMC draws above M
+    assert all(0.0 <= r["p-mass above the envelope"] <= r["p-share of HMC draws above"] <= 1.0 for r in check)
+    assert all(np.isfinite(r["sampler bias x cm"]) and np.isfinite(r["sampler bias y cm"]) for r in check)
     assert sum(r["demonstrations"] for r in check) == len(mod.read_npz(tmp_path / "data" / "learn-planar.npz")["X"])
 
 
@@ -560,11 +563,12 @@ def test_learning_script_coverage_quick(tmp_path):
     """--coverage: one JSON per replication (disjoint held-out rows), reused on a second run; the table once all are
     there; --replications selects a range, with clear errors for a bad one."""
     mod = _script()
-    assert mod.main(["--quick", "--coverage", "--replications", "1:2", "--out", str(tmp_path)]) == []
+    talos = ["--quick", "--coverage", "--problems", "learn-talos", "--out", str(tmp_path)]
+    assert mod.main(talos + ["--replications", "1:2"]) == []
     assert sorted(p.name for p in (tmp_path / "coverage").glob("rep-*.json")) == ["rep-n20-1.json"]
     assert not (tmp_path / "coverage.md").exists()
     first = (tmp_path / "coverage" / "rep-n20-1.json").read_text()
-    rows = mod.main(["--quick", "--coverage", "--out", str(tmp_path)])
+    rows = mod.main(talos)
     assert (tmp_path / "coverage" / "rep-n20-1.json").read_text() == first          # reused, not re-run
     assert [(r["n"], r["replication"]) for r in rows] == [(20, 0), (20, 1)]
     for r in rows:
@@ -586,6 +590,46 @@ def test_learning_script_coverage_quick(tmp_path):
         with pytest.raises(SystemExit, match="--replications"):
             mod.parse_replications(bad, 3)
     assert list(mod.parse_replications("1:", 3)) == [1, 2] and list(mod.parse_replications("2", 3)) == [2]
+
+
+def test_learning_script_planar_coverage_quick(tmp_path):
+    """--coverage --problems learn-planar: the acceptance replicated on disjoint held-out sets; each row's goal
+    errors, their z and the verdicts agree with one another, the summary counts them."""
+    mod = _script()
+    rows = mod.main(["--quick", "--coverage", "--problems", "learn-planar", "--out", str(tmp_path)])
+    assert [(r["problem"], r["n"], r["replication"]) for r in rows] == [("learn-planar", 20, 0), ("learn-planar", 20, 1)]
+    assert sorted(p.name for p in (tmp_path / "planar-coverage").glob("rep-*.json")) == ["rep-n20-0.json",
+                                                                                         "rep-n20-1.json"]
+    data = mod.read_npz(tmp_path / "data" / "learn-planar.npz")
+    for r in rows:
+        counts = np.bincount(np.asarray(data["labels"][50 + 20 * r["replication"]:][:20], int), minlength=3)
+        assert [r[f"count{j}"] for j in range(3)] == counts.tolist()         # the replication's own rows
+        for j in range(3):
+            z = np.array([r[f"z goal{j} x"], r[f"z goal{j} y"]])
+            assert np.linalg.norm(z) * r[f"goal{j}_se_cm"] == pytest.approx(r[f"goal{j}_err_cm"], rel=1e-9)
+            assert r[f"goal{j}_se_cm"] == pytest.approx(5.0 / np.sqrt(max(counts[j], 1)), rel=1e-9)
+        assert r["goals within"] == (r["goal_err_max_cm"] <= 1.0) and r["masses within"] == (r["mass_err_max"] <= 0.05)
+        assert r["accepted"] == (r["goals within"] and r["masses within"])
+        assert 0.0 <= r["chance of goals within (efficient)"] < 1.0
+    text = (tmp_path / "planar-coverage-summary.md").read_text()
+    assert "| all | 2 |" in text and (tmp_path / "planar-coverage.png").stat().st_size > 0
+
+
+def test_acceptance_chance_matches_a_simulated_ideal_learner():
+    """scripts/learning.py's acceptance_chance (enumerated counts) against a simulation of the ideal learner it
+    describes: multinomial counts, masses the counts' fractions, goal errors normal with SE s/√n_j."""
+    mod = _script()
+    masses, n, std = np.array([0.5, 0.3, 0.2]), 60, 5.0
+    p = mod.acceptance_chance(n, masses, std, goal_cm=1.5, mass_err=0.06)
+    rng = np.random.default_rng(5)
+    C = rng.multinomial(n, masses, size=40_000)
+    err = rng.normal(size=(len(C), 3, 2)) * std / np.sqrt(np.maximum(C, 1))[:, :, None]
+    goals = np.all((np.linalg.norm(err, axis=2) <= 1.5) & (C > 0), axis=1)
+    within = np.all(np.abs(C / n - masses) <= 0.06, axis=1)
+    for key, sim in (("goals", goals), ("masses", within), ("both", goals & within)):
+        assert p[key] == pytest.approx(sim.mean(), abs=4 * np.sqrt(0.25 / len(C)) + 1e-3)
+    assert 0.05 < p["both"] < p["goals"] < 0.9 and p["masses"] < 0.95          # not a trivial case
+    assert mod.acceptance_chance(n, masses, std, goal_cm=1e3, mass_err=1.0)["both"] == pytest.approx(1.0, abs=1e-4)
 
 
 def test_data_deviation_is_the_first_order_mle_on_the_grid(data):

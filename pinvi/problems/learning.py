@@ -146,7 +146,9 @@ def planar_demonstrations(problem, n, q, seed=0, pool=1_000_000, safety=1.0, chu
     min(1, w/M_new) / min(1, w/M_old), so that every draw seen is a rejection sample under the final envelope,
     which is at least the largest p̃/q of the mode among all the draws (pool and fresh). Returns (X (n, 10), labels
     (n,) the mode of each draw, report dict: masses, masses_stderr, counts, acceptance per mode, violations (fresh
-    draws above the envelope of their time), envelope_rise (log M_final − log M_pool), draws used, pool ESS)."""
+    draws above the envelope of their time), envelope_rise (log M_final − log M_pool), log_envelope (log M_final:
+    the draws of p where log p̃ − log q exceeds it are the ones the sampler under-represents), draws used, pool
+    ESS)."""
     rng = np.random.default_rng([int(seed), 101])
     target = problem.target
     goals = target.terms[1].expert.means
@@ -205,7 +207,7 @@ def planar_demonstrations(problem, n, q, seed=0, pool=1_000_000, safety=1.0, chu
     report = {"masses": masses, "masses_stderr": stderr, "counts": counts, "pool": pool,
               "pool_ess": float(1.0 / np.sum(w**2)), "outside": float(np.sum(w[lab < 0])),
               "acceptance": accepted / np.maximum(tried, 1), "violations": violations, "draws": drawn,
-              "envelope_rise": envelope - envelope0}
+              "envelope_rise": envelope - envelope0, "log_envelope": envelope}
     return X[order], labels[order], report
 
 

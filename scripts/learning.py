@@ -736,13 +736,16 @@ def planar_coverage_figure(rows, goals, path):
         ax.plot(2 * se * np.cos(t), 2 * se * np.sin(t), "k:", lw=1, label="2 SE (mean)")
         inside = np.linalg.norm(E, axis=1) <= GOAL_CM
         ax.scatter(E[:, 0], E[:, 1], s=16, c=np.where(inside, "C0", "C3"))
+        lim = 1.15 * max(GOAL_CM, 2 * se, float(np.max(np.abs(E))))
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
         ax.set_aspect("equal")
         ax.set_title(f"goal {j} {np.round(goals[j], 2).tolist()}: {inside.sum()} of {len(E)} within", fontsize=8)
         ax.set_xlabel("error x (cm)", fontsize=8)
         ax.tick_params(labelsize=7)
         if j == 0:
             ax.set_ylabel("error y (cm)", fontsize=8)
-            ax.legend(fontsize=7, loc="upper left")
+            fig.legend(*ax.get_legend_handles_labels(), fontsize=7, loc="lower center", ncol=2)
     fig.suptitle(f"learn-planar: {len(rows)} disjoint sets of {rows[0]['n']} exact demonstrations; "
                  f"{np.mean([r['goals within'] for r in rows]):.0%} with every goal within {GOAL_CM:g} cm "
                  f"(an efficient estimator: {np.mean([r['chance of goals within (efficient)'] for r in rows]):.0%})",

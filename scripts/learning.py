@@ -239,7 +239,8 @@ def planar_estimate(problem, res, counts, true_masses, cfg, tag, verbose):
     diff = g - truth["goal.means"]
     err = np.linalg.norm(diff, axis=1)
     se_goal = float(truth["goal.std"]) / np.sqrt(np.maximum(counts, 1))
-    est = {**{f"goal{j}_err_cm": 100 * err[j] for j in range(3)}, **{f"goal{j}_se_cm": 100 * se_goal[j] for j in range(3)},
+    est = {**{f"goal{j}_err_cm": 100 * err[j] for j in range(3)},
+           **{f"goal{j}_se_cm": 100 * se_goal[j] for j in range(3)},
            **{f"z goal{j} {a}": diff[j, i] / se_goal[j] for j in range(3) for i, a in enumerate("xy")},
            "goal_err_max_cm": 100 * float(err.max()),
            **{f"w{j}": w[j] for j in range(3)}, "weight_err_max": float(np.max(np.abs(w - truth["goal.weights"]))),
@@ -436,7 +437,8 @@ def sampler_check(cfg, out, verbose):
         D2 = D.reshape(-1, D.shape[-1])
         off = end_effector(D2).reshape(D.shape[0], D.shape[1], 2) - goals[j]
         m_h, se_h = off.reshape(-1, 2).mean(axis=0), off.reshape(-1, 2).std(axis=0) / np.sqrt(ess(off))
-        c = np.exp(np.minimum(0.0, data["log_envelope"][j] - (np.asarray(problem.target.log_prob(D2)) - q.log_prob(D2))))
+        log_w = np.asarray(problem.target.log_prob(D2)) - q.log_prob(D2)
+        c = np.exp(np.minimum(0.0, data["log_envelope"][j] - log_w))          # min(1, M q/p̃) at draws of p
         deficit = 1.0 - float(np.mean(c))
         bias = (c @ off.reshape(-1, 2)) / np.sum(c) - m_h
         d = E[lab == j] - goals[j]
@@ -681,7 +683,7 @@ def planar_coverage_study(cfg, which, out, verbose):
         masses_ok = est["mass_err_max"] <= MASS_ERR
         return {"n": n, "replication": r, **est, "goals within": bool(goals_ok), "masses within": bool(masses_ok),
                 "accepted": bool(goals_ok and masses_ok),
-                "chance of goals within (efficient)": float(np.prod(1 - np.exp(-GOAL_CM**2 / (2 * se**2)))),
+                "chance of goals within (efficient)": float(goals_chance(se)),
                 "seconds": res.seconds, "status": res.status}
     rows = replications(specs, which, d, run_one)
     if rows is None:
@@ -711,6 +713,11 @@ def planar_coverage_study(cfg, which, out, verbose):
     return rows, summary
 
 
+def goals_chance(se, goal_cm=GOAL_CM):
+    """P(every goal within goal_cm) when each goal's error is normal with SE se[..., j] per coordinate (Rayleigh)."""
+    return np.prod(1 - np.exp(-goal_cm**2 / (2 * np.asarray(se, float) ** 2)), axis=-1)
+
+
 def acceptance_chance(n, masses, std_cm, goal_cm=GOAL_CM, mass_err=MASS_ERR):
     """The chance that an ideal learner meets learn-planar's acceptance from n exact demonstrations: the counts per
     mode multinomial(n, masses) (enumerated), its mode masses the data's mode fractions (the MLE of free weights
@@ -719,7 +726,7 @@ def acceptance_chance(n, masses, std_cm, goal_cm=GOAL_CM, mass_err=MASS_ERR):
     from scipy.stats import multinomial
     C = np.array([(a, b, n - a - b) for a in range(n + 1) for b in range(n + 1 - a)])
     pm = multinomial.pmf(C, n, np.asarray(masses, float) / np.sum(masses))
-    goals = np.prod(np.where(C > 0, 1 - np.exp(-goal_cm**2 * np.maximum(C, 1) / (2 * std_cm**2)), 0.0), axis=1)
+    goals = np.where(np.all(C > 0, axis=1), goals_chance(std_cm / np.sqrt(np.maximum(C, 1)), goal_cm), 0.0)
     within = np.all(np.abs(C / n - masses) <= mass_err, axis=1)
     return {"goals": float(pm @ goals), "masses": float(pm @ within), "both": float(pm @ (goals * within))}
 

@@ -6,7 +6,9 @@
   (`planar_demonstrations`): the mode masses (the share of p's mass within 0.25 of each g_j) from ≥ 10⁶
   importance draws of a mixture fitted to p̃, the number of draws per mode multinomial with these masses, and
   within each mode rejection sampling from draws of the same mixture with the envelope max p̃/q of the mode
-  over all the draws seen (raised, with the accepted draws thinned to match, when a fresh draw exceeds it).
+  over all the draws seen (raised, with the accepted draws thinned to match, when a fresh draw exceeds it). The
+  ratio p̃/q is unbounded, so the draws miss the share of p's mass where it exceeds the final envelope: measured
+  with HMC draws of p by `scripts/learning.py --sampler-check`, 2·10⁻⁴ to 1.6·10⁻³ per mode (seeds 0–2).
 * **learn-talos** — talos34 with the left-gripper mean (0.1, 0.5, 1.0), gripper σ = 0.02 and balance σ = 0.01
   unknown ("gripper.mean", "gripper.std", "balance.std"); demonstrations from a long HMC run at the true values
   (`talos_demonstrations`: R̂ ≤ 1.01 checked, the chains thinned to about one draw per effective sample).

@@ -409,6 +409,16 @@ def data_check(cfg, out, verbose):
     return rows
 
 
+def envelope_deficit(log_w, log_envelope, f):
+    """What rejection sampling under the envelope M misses, from draws of p: log_w = log p̃ − log q at the draws,
+    f (N, k) a function of them. The sampler draws r ∝ q·min(p̃/q, M); with c = min(1, M q/p̃) it returns the share
+    of p's mass it misses, E_p[1 − c], the bias of f's mean, E_r[f] − E_p[f] = E_p[f c]/E_p[c] − E_p[f], and the
+    share of the draws above the envelope."""
+    c = np.exp(np.minimum(0.0, log_envelope - np.asarray(log_w, float)))
+    f = np.asarray(f, float)
+    return 1.0 - float(np.mean(c)), (c @ f) / np.sum(c) - f.mean(axis=0), float(np.mean(c < 1))
+
+
 def sampler_check(cfg, out, verbose):
     """`--sampler-check`: are learn-planar's exact demonstrations (`planar_demonstrations`, rejection sampling from
     a fitted mixture q) drawn from p? Per mode, a long HMC run within the mode (`hmc_draws`: 64 chains started at
@@ -438,16 +448,14 @@ def sampler_check(cfg, out, verbose):
         off = end_effector(D2).reshape(D.shape[0], D.shape[1], 2) - goals[j]
         m_h, se_h = off.reshape(-1, 2).mean(axis=0), off.reshape(-1, 2).std(axis=0) / np.sqrt(ess(off))
         log_w = np.asarray(problem.target.log_prob(D2)) - q.log_prob(D2)
-        c = np.exp(np.minimum(0.0, data["log_envelope"][j] - log_w))          # min(1, M q/p̃) at draws of p
-        deficit = 1.0 - float(np.mean(c))
-        bias = (c @ off.reshape(-1, 2)) / np.sum(c) - m_h
+        deficit, bias, above = envelope_deficit(log_w, data["log_envelope"][j], off.reshape(-1, 2))
         d = E[lab == j] - goals[j]
         m_d, se_d = d.mean(axis=0), d.std(axis=0, ddof=1) / np.sqrt(len(d))
         z = (m_d - m_h) / np.hypot(se_d, se_h)
         rows.append({"mode": j, "demonstrations": len(d), "demo offset x cm": 100 * m_d[0],
                      "demo offset y cm": 100 * m_d[1], "HMC offset x cm": 100 * m_h[0], "HMC offset y cm": 100 * m_h[1],
                      "z x": z[0], "z y": z[1], "p-mass above the envelope": deficit,
-                     "p-share of HMC draws above": float(np.mean(c < 1)), "sampler bias x cm": 100 * bias[0],
+                     "p-share of HMC draws above": above, "sampler bias x cm": 100 * bias[0],
                      "sampler bias y cm": 100 * bias[1], "HMC accept": float(np.mean(res.accept_stat))})
         log(f"learn-planar mode {j}: demonstrations' offset {np.round(100 * m_d, 3)} cm, HMC {np.round(100 * m_h, 3)} "
             f"cm, z {np.round(z, 2)}; the sampler's deficit {deficit:.2e} of p's mass, its bias "

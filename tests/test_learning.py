@@ -615,6 +615,31 @@ def test_learning_script_planar_coverage_quick(tmp_path):
     assert "| all | 2 |" in text and (tmp_path / "planar-coverage.png").stat().st_size > 0
 
 
+def test_envelope_deficit_matches_quadrature_and_the_rejection_sampler():
+    """scripts/learning.py's envelope_deficit on p = N(0, 1), q = N(0, 0.8²) (p̃/q unbounded) with an envelope
+    below the ratio's tails: its deficit and the bias of E[x²] from draws of p against quadrature, and the bias
+    against an actual rejection sampler under that envelope."""
+    from scipy.stats import norm
+    mod = _script()
+    x = np.linspace(-12, 12, 200_001)
+    log_w_of = lambda v: norm.logpdf(v) - norm.logpdf(v, scale=0.8)  # noqa: E731
+    log_M = float(log_w_of(2.0))                                          # p̃/q exceeds M beyond |x| = 2
+    p, c = norm.pdf(x), np.exp(np.minimum(0.0, log_M - log_w_of(x)))
+    dx = x[1] - x[0]
+    deficit_exact = 1.0 - np.sum(p * c) * dx
+    bias_exact = np.sum(x**2 * p * c) / np.sum(p * c) - 1.0
+    rng = np.random.default_rng(8)
+    X = rng.normal(size=400_000)
+    deficit, bias, above = mod.envelope_deficit(log_w_of(X), log_M, (X**2)[:, None])
+    assert 0.01 < deficit_exact < 0.1                                      # a real deficit
+    assert deficit == pytest.approx(deficit_exact, abs=2e-3)
+    assert bias[0] == pytest.approx(bias_exact, abs=0.01) and bias_exact < -0.05
+    assert above == pytest.approx(2 * norm.sf(2.0), abs=2e-3)
+    Y = rng.normal(scale=0.8, size=2_000_000)                               # rejection under M
+    kept = Y[np.log(rng.random(len(Y))) < log_w_of(Y) - log_M]
+    assert np.mean(kept**2) - 1.0 == pytest.approx(bias_exact, abs=0.01)
+
+
 def test_acceptance_chance_matches_a_simulated_ideal_learner():
     """scripts/learning.py's acceptance_chance (enumerated counts) against a simulation of the ideal learner it
     describes: multinomial counts, masses the counts' fractions, goal errors normal with SE s/√n_j."""

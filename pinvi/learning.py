@@ -949,11 +949,11 @@ def _check_average(average):
 def tail_average(parameters, history, last, k):
     """The mean, in free coordinates φ, of the last k iterates: the history's θ rows (θ before each iteration's
     step) after the first len − (k − 1), and `last` (θ after the final step). Polyak–Ruppert (suffix) averaging:
-    the stochastic-approximation noise of the final iterate averaged out (k = 1: `last`)."""
-    cols = parameters.columns()
-    H = np.array([history[c] for c in cols], float).T
-    rows = [parameters.unflat(h) for h in H[max(len(H) - (int(k) - 1), 0):]] if k > 1 else []
-    free = [parameters.free(v) for v in rows + [last]]
+    the stochastic-approximation noise of the final iterate averaged out (k ≤ 1: `last` itself)."""
+    if k <= 1:
+        return last
+    H = np.array([history[c] for c in parameters.columns()], float).T
+    free = [parameters.free(v) for v in [parameters.unflat(h) for h in H[max(len(H) - (int(k) - 1), 0):]] + [last]]
     return parameters.from_free({n: np.mean([f[n] for f in free], axis=0) for n in parameters.names})
 
 
@@ -1051,7 +1051,7 @@ def _optimise(method, parameters, X, estimator, *, iterations, lr, decay, averag
     chains = getattr(estimator, "X", None)
     last = parameters.values()
     k = int(np.ceil(average * iterations)) if status == "completed" else 1
-    values = tail_average(parameters, history, last, k) if k > 1 else last
+    values = tail_average(parameters, history, last, k)
     parameters.set(values)
     return LearnResult(method, parameters, values, initial, history, it, evaluations,
                        time.perf_counter() - t0, status, stopped, getattr(estimator, "q", None),

@@ -94,6 +94,12 @@ def load_note(start):
             f"{fmt3(os.getloadavg())} ({os.cpu_count()} cores).")
 
 
+def machine():
+    """This machine and the numerical stack, for a table's footer."""
+    import platform
+    return f"{platform.machine()}, Python {platform.python_version()}, NumPy {np.__version__}"
+
+
 def command_line(script, argv):
     return "python scripts/" + script + (" " + " ".join(argv) if argv else "")
 

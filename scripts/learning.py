@@ -46,7 +46,6 @@ target's description), results.json. Progress lines on stderr.
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -56,7 +55,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-from pinvi import solve  # noqa: E402
 from pinvi.distributions import GaussianMixture, model_from_state, model_state  # noqa: E402
 from pinvi.files import atomic_write_text, read_npz, save_npz  # noqa: E402
 from pinvi.evaluation.hmc import ess  # noqa: E402
@@ -138,9 +136,8 @@ def cached(path, settings, make, required=()):
 
 
 def fit(problem, seed, overrides, label, verbose):
-    res = solve(problem, seed=seed, progress=verbose, evaluate=False, **overrides)
-    log(f"{label}: q fitted in {res.seconds:.1f} s, {res.evaluations} evaluations, −ELBO "
-        f"{res.history['neg_elbo'][-1]:.3f}")
+    """q fitted to p̃ at the experts' current θ (`_common.fit`: `pinvi.solve` with the recipe and overrides)."""
+    res = C.fit(problem, label=f"learning: {label}", verbose=verbose, seed=seed, **overrides)
     return res.model, res
 
 
@@ -582,8 +579,7 @@ def coverage_summary(rows, cols):
     """Per size and over all: per parameter the share of |z| ≤ 2 and the mean z², and the share of replications
     with every parameter within two SE (and the same for z of the last iterate instead of the tail average)."""
     out = []
-    for n in sorted({r["n"] for r in rows}) + ["all"]:
-        sel = [r for r in rows if n == "all" or r["n"] == n]
+    for n, sel in by_size(rows):
         Z = np.array([[r[f"z {c}"] for c in cols] for r in sel])
         Zl = np.array([[r[f"z_last {c}"] for c in cols] for r in sel])
         Zf = np.array([[r[f"z_free {c}"] for c in cols] for r in sel])
@@ -699,8 +695,7 @@ def planar_coverage_study(cfg, which, out, verbose):
     std_cm = 100 * float(problem.info["truth"]["goal.std"])
     ideal = {n: acceptance_chance(n, true_masses, std_cm) for n in {r["n"] for r in rows}}
     summary = []
-    for n in sorted({r["n"] for r in rows}) + ["all"]:
-        sel = [r for r in rows if n == "all" or r["n"] == n]
+    for n, sel in by_size(rows):
         Z = np.array([[r[f"z goal{j} {a}"] for j in range(3) for a in "xy"] for r in sel])
         summary.append({"n": n, "replications": len(sel),
                         "goals within": float(np.mean([r["goals within"] for r in sel])),
@@ -783,10 +778,22 @@ def planar_coverage_notes(cfg):
             "estimates the same chance for pinvi."]
 
 
+def write_summary(path, title, command, tables, notes, t0):
+    """A study's summary page: title, command, tables, notes and the time taken on this machine (atomic)."""
+    text = [f"# {title}", "", f"Command: `{command}`", ""] + [x for t in tables for x in (t, "")]
+    text += [f"- {n}" for n in notes] + ["", f"Total {time.perf_counter() - t0:.0f} s on {C.machine()}."]
+    atomic_write_text(path, "\n".join(text) + "\n")
+    log(f"{title}: done; {path}")
+
+
+def by_size(rows):
+    """(n, the rows of size n) for each size in order, then ("all", rows): the groups of a coverage summary."""
+    return [(n, [r for r in rows if r["n"] == n]) for n in sorted({r["n"] for r in rows})] + [("all", rows)]
+
+
 def coverage_main(args, cfg, out, command, t0):
     """`--coverage`: the coverage study of each problem in --problems (its `--replications`); the summaries in
     coverage-summary.md (learn-talos) and planar-coverage-summary.md. Returns the rows of the finished studies."""
-    machine = f"{platform.machine()}, Python {platform.python_version()}, NumPy {np.__version__}"
     done = []
     if "learn-talos" in args.problems:
         specs = coverage_specs(cfg)
@@ -797,21 +804,15 @@ def coverage_main(args, cfg, out, command, t0):
                     "z_data mean z² (all entries)", "corr(z, z_data)", "z_last within (all entries)",
                     "z_last mean z² (all entries)", "mc noise / SE (median)"]
             per = ["n"] + [k for k in cov[0] if k.startswith(("within θ", "mean z² θ", "mean z_data² θ"))]
-            text = ["# learn-talos coverage", "", f"Command: `{command}`", "", C.markdown_table(cov, cols), "",
-                    C.markdown_table(cov, per), "", *[f"- {n}" for n in coverage_notes(cfg)], "",
-                    f"Total {time.perf_counter() - t0:.0f} s on {machine}."]
-            atomic_write_text(out / "coverage-summary.md", "\n".join(text) + "\n")
-            log(f"coverage: done; {out / 'coverage-summary.md'}")
+            write_summary(out / "coverage-summary.md", "learn-talos coverage", command,
+                          [C.markdown_table(cov, cols), C.markdown_table(cov, per)], coverage_notes(cfg), t0)
             done += rows
     if "learn-planar" in args.problems:
         specs = coverage_specs(cfg, "planar_coverage")
         rows, cov = planar_coverage_study(cfg, parse_replications(args.replications, len(specs)), out, args.verbose)
         if rows is not None:
-            text = ["# learn-planar coverage", "", f"Command: `{command}`", "", C.markdown_table(cov, list(cov[0])),
-                    "", *[f"- {n}" for n in planar_coverage_notes(cfg)], "",
-                    f"Total {time.perf_counter() - t0:.0f} s on {machine}."]
-            atomic_write_text(out / "planar-coverage-summary.md", "\n".join(text) + "\n")
-            log(f"planar coverage: done; {out / 'planar-coverage-summary.md'}")
+            write_summary(out / "planar-coverage-summary.md", "learn-planar coverage", command,
+                          [C.markdown_table(cov, list(cov[0]))], planar_coverage_notes(cfg), t0)
             done += [{"problem": "learn-planar", **r} for r in rows]
     return done
 
@@ -903,7 +904,7 @@ def main(argv=None):
     (out / "data").mkdir(exist_ok=True)
     t0 = time.perf_counter()
     results = {"command": C.command_line("learning.py", argv), "settings": {k: v for k, v in cfg.items()},
-               "machine": f"{platform.machine()}, Python {platform.python_version()}, NumPy {np.__version__}"}
+               "machine": C.machine()}
     summary = ["# Learning expert parameters from demonstrations", "", f"Command: `{results['command']}`", ""]
     rows_all = []
     if args.data_check:
